@@ -1,0 +1,44 @@
+"""diffshade: the OpenGL fixed-function lighting model, differentiable in JAX.
+
+One flat namespace: scene classes (:class:`Scene`, :class:`Material`,
+:class:`Light`, ...), the forward model (:func:`render`, :func:`fragments`,
+:func:`shade`), and I/O (:func:`load_scene`, :func:`save_scene`,
+:func:`read_image`, :func:`write_image`).
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from ._geometry import Fragments as Fragments
+from ._io import ImageFileError as ImageFileError
+from ._io import MissingImageError as MissingImageError
+from ._io import load_scene as load_scene
+from ._io import read_image as read_image
+from ._io import read_image_scene as read_image_scene
+from ._io import save_scene as save_scene
+from ._io import scene_from_dict as scene_from_dict
+from ._io import scene_to_dict as scene_to_dict
+from ._io import to_8bit as to_8bit
+from ._io import write_image as write_image
+from ._lighting import Terms as Terms
+from ._render import fragments as fragments
+from ._render import render as render
+from ._render import shade as shade
+from ._safe import Vec3 as Vec3
+from ._scene import Frustum as Frustum
+from ._scene import Light as Light
+from ._scene import LightModel as LightModel
+from ._scene import Material as Material
+from ._scene import Ortho as Ortho
+from ._scene import Perspective as Perspective
+from ._scene import Scene as Scene
+from ._scene import Sphere as Sphere
+from ._scene import Viewport as Viewport
+from ._scene import cast as cast
+from ._scene import lecture_ortho as lecture_ortho
+from ._scene import lecture_scene as lecture_scene
+from ._xla import set_cpu_flags as set_cpu_flags
+
+try:
+    __version__ = version("diffshade")
+except PackageNotFoundError:  # a source tree that is not installed
+    __version__ = "0.0.0"

@@ -1,0 +1,353 @@
+"""Scenes as JSON with OpenGL names, and images through OpenImageIO.
+
+Every JSON key is optional and takes OpenGL's default; unknown keys are errors
+that name the allowed ones. EXR files hold linear float values and the scene
+that made them (the string attribute ``diffshade:scene``); PNG files hold 8-bit
+framebuffer values ``floor(255 * clamp(c) + 0.5)``, as OpenGL writes them (no
+sRGB encoding). Files are written to a temporary name beside the target and
+renamed into place, so a crash never leaves a half-written file under the
+final name.
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from ._scene import (
+    GEOMETRIES,
+    PROJECTIONS,
+    Geometry,
+    Light,
+    LightModel,
+    Material,
+    Scene,
+    Viewport,
+)
+
+SCENE_ATTRIBUTE = "diffshade:scene"
+IMAGE_FORMATS = (".exr", ".png")
+
+
+class ImageFileError(ValueError):
+    """An image file that cannot be read or written."""
+
+
+class MissingImageError(FileNotFoundError, ImageFileError):
+    """An image file that does not exist."""
+
+
+# ------------------------------------------------------------------------ JSON in
+
+
+def _check_keys(where: str, d: Any, allowed: tuple[str, ...]) -> None:
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: expected a JSON object, got {type(d).__name__}")
+    for key in d:
+        if key not in allowed:
+            close = difflib.get_close_matches(key, allowed, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ValueError(
+                f"{where}: unknown key {key!r}{hint}; allowed keys: {', '.join(sorted(allowed))}"
+            )
+
+
+def _build(where: str, cls: type, kwargs: dict) -> Any:
+    try:
+        return cls(**kwargs)
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None
+    except TypeError as e:  # a value of the wrong kind that the class could not take
+        raise ValueError(f"{where}: {e}") from None
+
+
+def _integer(where: str, v: Any) -> Any:
+    if isinstance(v, float) and v.is_integer():
+        return int(v)
+    return v
+
+
+def _material(where: str, d: Any) -> Material:
+    _check_keys(where, d, (*Material.colors, "shininess"))
+    return _build(where, Material, d)
+
+
+def _tagged(where: str, d: Any, kinds: dict[str, type], default: str) -> Any:
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: expected a JSON object, got {type(d).__name__}")
+    d = dict(d)
+    kind = d.pop("type", default)
+    if kind not in kinds:
+        raise ValueError(f"{where}.type must be one of {', '.join(kinds)}; got {kind!r}")
+    cls = kinds[kind]
+    _check_keys(where, d, ("type", *cls.keys))
+    return _build(where, cls, d)
+
+
+def scene_from_dict(d: dict) -> Scene:
+    """Build a :class:`Scene` from its JSON form (module docstring)."""
+    _check_keys("scene", d, Scene.keys)
+    kw: dict[str, Any] = {}
+    for key in ("shade_model", "specular_model", "channels", "clamp", "normalize"):
+        if key in d:
+            kw[key] = d[key]
+    if "viewport" in d:
+        v = d["viewport"]
+        _check_keys("viewport", v, ("width", "height"))
+        kw["viewport"] = _build(
+            "viewport", Viewport, {k: _integer(f"viewport.{k}", x) for k, x in v.items()}
+        )
+    if "projection" in d:
+        kw["projection"] = _tagged("projection", d["projection"], PROJECTIONS, "ortho")
+    if "modelview" in d:
+        kw["modelview"] = d["modelview"]
+    if "clear_color" in d:
+        kw["clear_color"] = d["clear_color"]
+    if "light_model" in d:
+        lm = d["light_model"]
+        _check_keys("light_model", lm, ("ambient", "local_viewer", "two_side", "color_control"))
+        kw["light_model"] = _build("light_model", LightModel, lm)
+    if "lights" in d:
+        lights = d["lights"]
+        if not isinstance(lights, list):
+            raise ValueError(f"lights: expected a list of lights, got {type(lights).__name__}")
+        built = []
+        for i, light in enumerate(lights):
+            _check_keys(f"lights[{i}]", light, Light.keys)
+            built.append(_build(f"lights[{i}]", Light, light))
+        kw["lights"] = built
+    if "material" in d:
+        kw["material"] = _material("material", d["material"])
+    if d.get("back_material") is not None:
+        kw["back_material"] = _material("back_material", d["back_material"])
+    if "geometry" in d:
+        kw["geometry"] = _tagged("geometry", d["geometry"], GEOMETRIES, "sphere")
+    return _build("scene", Scene, kw)
+
+
+def load_scene(source: str | os.PathLike | dict) -> Scene:
+    """A :class:`Scene` from a JSON file, a JSON string, or an already parsed dict."""
+    if isinstance(source, dict):
+        return scene_from_dict(source)
+    text = str(source)
+    if isinstance(source, str) and text.lstrip().startswith("{"):
+        where = "scene JSON"
+    else:
+        where = text
+        try:
+            text = Path(source).read_text()
+        except FileNotFoundError:
+            raise FileNotFoundError(f"scene file not found: {source}") from None
+        except OSError as e:
+            raise ValueError(f"cannot read scene file {source}: {e}") from None
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{where}: not valid JSON ({e})") from None
+    return scene_from_dict(d)
+
+
+# ----------------------------------------------------------------------- JSON out
+
+
+def _plain(x: Any) -> Any:
+    if isinstance(x, jax.Array | np.ndarray):
+        a = np.asarray(x, dtype=float)
+        return float(a) if a.ndim == 0 else a.tolist()
+    return x
+
+
+def _fields(obj: Any, keys: tuple[str, ...]) -> dict[str, Any]:
+    return {k: _plain(getattr(obj, k)) for k in keys}
+
+
+def scene_to_dict(scene: Scene) -> dict:
+    """The JSON form of ``scene``, every key explicit."""
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(scene)):
+        raise ValueError("scene_to_dict needs concrete values, not traced ones")
+    mkeys = (*Material.colors, "shininess")
+    geometry: Geometry = scene.geometry
+    return {
+        "viewport": {"width": scene.viewport.width, "height": scene.viewport.height},
+        "clear_color": _plain(scene.clear_color),
+        "projection": {
+            "type": scene.projection.type,
+            **_fields(scene.projection, scene.projection.keys),
+        },
+        "modelview": _plain(scene.modelview),
+        "shade_model": scene.shade_model,
+        "specular_model": scene.specular_model,
+        "channels": scene.channels,
+        "clamp": scene.clamp,
+        "normalize": scene.normalize,
+        "light_model": {
+            "ambient": _plain(scene.light_model.ambient),
+            "local_viewer": scene.light_model.local_viewer,
+            "two_side": scene.light_model.two_side,
+            "color_control": scene.light_model.color_control,
+        },
+        "lights": [_fields(light, Light.keys) for light in scene.lights],
+        "material": _fields(scene.material, mkeys),
+        "back_material": None
+        if scene.back_material is None
+        else _fields(scene.back_material, mkeys),
+        "geometry": {"type": geometry.type, **_fields(geometry, geometry.keys)},
+    }
+
+
+def scene_to_json(scene: Scene) -> str:
+    return json.dumps(scene_to_dict(scene), indent=2)
+
+
+def atomic_write(path: str | os.PathLike, write: Any, suffix: str | None = None) -> None:
+    """Call ``write(tmp_path)`` on a temporary file beside ``path``, then rename it into
+    place. The temporary name keeps ``path``'s extension (OpenImageIO picks its
+    writer by extension); on any error it is removed."""
+    path = Path(path)
+    suffix = path.suffix if suffix is None else suffix
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{suffix}", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual mode
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_scene(scene: Scene, path: str | os.PathLike) -> None:
+    """Write ``scene`` as JSON (every key explicit); :func:`load_scene` reads it back."""
+    text = scene_to_json(scene) + "\n"
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
+# ------------------------------------------------------------------------- images
+
+
+def _oiio():
+    import OpenImageIO as oiio  # noqa: PLC0415  (a large extension: loaded when used)
+
+    return oiio
+
+
+def to_8bit(image: np.ndarray) -> np.ndarray:
+    """Framebuffer values ``floor(255 * clamp(c, 0, 1) + 0.5)`` (round half up, as GL)."""
+    return np.floor(255.0 * np.clip(np.asarray(image, dtype=np.float64), 0.0, 1.0) + 0.5).astype(
+        np.uint8
+    )
+
+
+def _as_hwc(image: Any) -> np.ndarray:
+    a = np.asarray(image)
+    if a.ndim == 2:
+        a = a[..., None]
+    if a.ndim != 3 or a.shape[-1] not in (1, 3, 4):
+        raise ValueError(
+            f"image must have shape (height, width) or (height, width, 1|3|4), got {a.shape}"
+        )
+    return a
+
+
+def write_image(path: str | os.PathLike, image: Any, scene: Scene | None = None) -> None:
+    """Write an ``(H, W, C)`` image (row 0 at the top) as EXR (float) or PNG (8-bit).
+
+    ``scene``, if given, is stored in an EXR header as ``diffshade:scene``. The
+    EXR ``DateTime`` attribute is fixed, so equal images give equal bytes.
+    """
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext not in IMAGE_FORMATS:
+        raise ImageFileError(
+            f"{path}: unsupported image format {ext or '(none)'}; allowed: "
+            f"{', '.join(IMAGE_FORMATS)}"
+        )
+    a = _as_hwc(image)
+    if np.issubdtype(a.dtype, np.floating) and not np.all(np.isfinite(a)):
+        bad = int(np.sum(~np.isfinite(a)))
+        raise ValueError(f"{path}: image has {bad} non-finite values; refusing to write it")
+    h, w, c = a.shape
+    oiio = _oiio()
+    if ext == ".exr":
+        data = np.ascontiguousarray(a, dtype=np.float32)
+        spec = oiio.ImageSpec(w, h, c, "float")
+        spec.attribute("compression", "zip")
+        spec.attribute("DateTime", "1970:01:01 00:00:00")
+        if scene is not None:
+            spec.attribute(SCENE_ATTRIBUTE, json.dumps(scene_to_dict(scene)))
+    else:
+        data = a if a.dtype == np.uint8 else to_8bit(a)
+        data = np.ascontiguousarray(data)
+        spec = oiio.ImageSpec(w, h, c, "uint8")
+
+    def write(tmp: str) -> None:
+        out = oiio.ImageOutput.create(tmp)
+        if out is None:
+            raise ImageFileError(f"{path}: {oiio.geterror()}")
+        try:
+            if not out.open(tmp, spec):
+                raise ImageFileError(f"{path}: {out.geterror()}")
+            if not out.write_image(data):
+                raise ImageFileError(f"{path}: {out.geterror()}")
+        finally:
+            out.close()
+
+    atomic_write(path, write)
+
+
+def _open(path: str | os.PathLike) -> Any:
+    path = Path(path)
+    if not path.exists():
+        raise MissingImageError(2, "image file not found", str(path))
+    oiio = _oiio()
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise ImageFileError(f"{path}: cannot read image ({oiio.geterror() or 'unknown format'})")
+    return inp
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """Read an image as a float32 ``(H, W, C)`` array, row 0 at the top.
+
+    8-bit files give ``value / 255`` (the framebuffer value, no sRGB decoding);
+    EXR files give their float values.
+    """
+    inp = _open(path)
+    try:
+        spec = inp.spec()
+        if spec.format == "uint8":
+            data = inp.read_image("uint8")
+            a = None if data is None else data.astype(np.float32) / np.float32(255)
+        elif spec.format == "uint16":
+            data = inp.read_image("uint16")
+            a = None if data is None else data.astype(np.float32) / np.float32(65535)
+        else:
+            a = inp.read_image("float")
+        if a is None:
+            raise ImageFileError(f"{path}: cannot read image ({inp.geterror()})")
+    finally:
+        inp.close()
+    a = np.asarray(a, dtype=np.float32)
+    if a.ndim == 2:
+        a = a[..., None]
+    return a
+
+
+def read_image_scene(path: str | os.PathLike) -> Scene | None:
+    """The scene stored in an EXR header by :func:`write_image`, or ``None``."""
+    inp = _open(path)
+    try:
+        text = inp.spec().getattribute(SCENE_ATTRIBUTE)
+    finally:
+        inp.close()
+    return None if text is None else scene_from_dict(json.loads(text))

@@ -1,0 +1,103 @@
+"""Fragments + scene -> image: the shading stage, and the public ``render``.
+
+``fragments(scene)`` runs the geometry stage once; ``shade(scene, fragments)``
+runs the lighting equation on them and is the hot, differentiated path;
+``render(scene)`` is the two in a row.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._geometry import Fragments, sphere_fragments
+from ._lighting import Terms, channel, combine, lighting_terms
+from ._safe import Vec3
+from ._scene import Material, Scene, Sphere
+
+
+def fragments(scene: Scene) -> Fragments:
+    """The geometry stage: which surface point and normal each pixel sees.
+
+    Depends only on the geometry, the modelview, the projection and the
+    viewport; compute it once and pass it to :func:`shade` for every change of
+    material or lights.
+    """
+    if isinstance(scene.geometry, Sphere):
+        return sphere_fragments(scene)
+    raise ValueError(f"Scene.geometry: no renderer for {type(scene.geometry).__name__}")
+
+
+def _sided(scene: Scene, frags: Fragments) -> tuple[Vec3, Material]:
+    """Normals and material per sample, with two-sided lighting's flip for back faces."""
+    n, material = frags.normal, scene.material
+    if not scene.light_model.two_side:
+        return n, material
+    back = frags.back
+    n = Vec3(*(jnp.where(back, -c, c) for c in n))
+    if scene.back_material is not None:
+
+        def pick(front: Array, other: Array) -> Array:
+            b = back.reshape(back.shape + (1,) * front.ndim)
+            return jnp.where(b, other, front)
+
+        material = jax.tree.map(pick, material, scene.back_material)
+    return n, material
+
+
+def shade_samples(scene: Scene, frags: Fragments) -> tuple[Float[Array, "n c"], Terms]:
+    """Colors (clamped as the scene says) and the unclamped terms of every sample."""
+    n, material = _sided(scene, frags)
+    terms = lighting_terms(
+        frags.position,
+        n,
+        material,
+        scene.lights,
+        scene.light_model,
+        specular_model=scene.specular_model,
+        channels=scene.channels,
+    )
+    color = combine(terms, clamp=scene.clamp, color_control=scene.light_model.color_control)
+    return color, terms
+
+
+def background(scene: Scene) -> Float[Array, " c"]:
+    """The clear color's channels (GL_COLOR_CLEAR_VALUE)."""
+    return channel(scene.clear_color.astype(scene.dtype), scene.channels)
+
+
+@eqx.filter_jit
+def shade(scene: Scene, frags: Fragments, *, terms: bool = False) -> Any:
+    """The shading stage: an ``(height, width, channels)`` image from precomputed fragments.
+
+    With ``terms=True``, returns ``(image, Terms)`` where each term is an image
+    too (zero where nothing is covered): the emission and ambient sum, and the
+    diffuse and specular contribution of every light, before the clamp.
+    """
+    color, t = shade_samples(scene, frags)
+    image = frags.to_image(color, background(scene))
+    if not terms:
+        return image
+    zero = jnp.zeros_like(background(scene))
+    as_image = lambda v: frags.to_image(v, zero)  # noqa: E731
+    return image, Terms(
+        as_image(t.emission_ambient),
+        tuple(as_image(v) for v in t.diffuse),
+        tuple(as_image(v) for v in t.specular),
+    )
+
+
+@eqx.filter_jit
+def render(scene: Scene, *, terms: bool = False) -> Any:
+    """Render ``scene`` to a float image of shape ``(height, width, channels)``.
+
+    Row 0 is the top of the image; uncovered pixels hold the clear color.
+    Differentiable with respect to every numeric leaf of the scene (camera and
+    geometry leaves get zero gradients). ``terms=True`` also returns the
+    per-term images (see :func:`shade`).
+    """
+    return shade(scene, fragments(scene), terms=terms)
