@@ -21,6 +21,7 @@ from ._io import to_8bit as to_8bit
 from ._io import write_image as write_image
 from ._lighting import Terms as Terms
 from ._render import fragments as fragments
+from ._render import lighting as lighting
 from ._render import render as render
 from ._render import shade as shade
 from ._safe import Vec3 as Vec3

@@ -82,7 +82,8 @@ def spot_factor(light: Light, L: Vec3) -> Array | float:
         return 1.0
     S = normalize(Vec3.of(light.spot_direction))
     c = -dot(L, S)
-    cos_cutoff = np.cos(np.deg2rad(light.spot_cutoff))
+    # Rounded to 15 digits so that 60 and 90 degrees give exactly 0.5 and 0.
+    cos_cutoff = float(np.round(np.cos(np.deg2rad(light.spot_cutoff)), 15))
     return jnp.where(c >= cos_cutoff, pow_clamped(c, light.spot_exponent), 0)
 
 

@@ -101,3 +101,33 @@ def render(scene: Scene, *, terms: bool = False) -> Any:
     per-term images (see :func:`shade`).
     """
     return shade(scene, fragments(scene), terms=terms)
+
+
+@eqx.filter_jit
+def lighting(
+    scene: Scene,
+    position: Float[Array, "*points 3"],
+    normal: Float[Array, "*points 3"],
+    *,
+    terms: bool = False,
+) -> Any:
+    """The lighting equation at eye-space points with (lighting) normals, shape ``(..., 3)``.
+
+    Uses the scene's material, lights, light model, specular model, channels and
+    clamp; the normals are used as given (front face). Returns colors of shape
+    ``(..., channels)``, or ``(colors, Terms)`` with ``terms=True``.
+    """
+    dtype = scene.dtype
+    P = Vec3(*jnp.moveaxis(jnp.asarray(position, dtype), -1, 0))
+    n = Vec3(*jnp.moveaxis(jnp.asarray(normal, dtype), -1, 0))
+    t = lighting_terms(
+        P,
+        n,
+        scene.material,
+        scene.lights,
+        scene.light_model,
+        specular_model=scene.specular_model,
+        channels=scene.channels,
+    )
+    color = combine(t, clamp=scene.clamp, color_control=scene.light_model.color_control)
+    return (color, t) if terms else color
