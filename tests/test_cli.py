@@ -1,0 +1,49 @@
+"""The command line: demo, render, errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+import diffshade as ds
+
+
+def run(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "diffshade", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_demo_writes_the_lecture_sphere(tmp_path):
+    r = run("demo", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "lecture" in r.stdout and "rendered in" in r.stdout
+    img = ds.read_image(tmp_path / "lecture_sphere.png")
+    assert img.shape == (500, 500, 3)
+    scene = ds.cast(ds.read_image_scene(tmp_path / "lecture_sphere.exr"), np.float32)
+    want = ds.to_8bit(np.asarray(ds.render(scene)))  # the CLI renders in float32
+    np.testing.assert_array_equal(np.round(img * 255).astype(np.uint8), want)
+
+
+def test_render_command(tmp_path):
+    scene = {"viewport": {"width": 40, "height": 30}, "lights": [{"position": [1, 1, 1, 0]}],
+             "material": {"specular": [1, 1, 1], "shininess": 20}}
+    (tmp_path / "s.json").write_text(json.dumps(scene))
+    r = run("render", "s.json", "-o", "out.exr", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "40x30" in r.stdout and "ms" in r.stdout
+    np.testing.assert_allclose(ds.read_image(tmp_path / "out.exr"),
+                               np.asarray(ds.render(ds.cast(ds.load_scene(scene), np.float32))),
+                               atol=1e-6)
+
+
+def test_render_errors_are_one_line_and_exit_2(tmp_path):
+    (tmp_path / "bad.json").write_text(json.dumps({"material": {"shinyness": 3}}))
+    r = run("render", "bad.json", "-o", "x.png", cwd=tmp_path)
+    assert r.returncode == 2
+    assert "did you mean 'shininess'" in r.stderr and "Traceback" not in r.stderr
+    r = run("render", "missing.json", "-o", "x.png", cwd=tmp_path)
+    assert r.returncode == 2 and "scene file not found" in r.stderr
+    assert not (tmp_path / "x.png").exists()
