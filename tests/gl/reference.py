@@ -65,7 +65,8 @@ image is still RGB, compare one channel); ``clamp`` (``False`` turns off
 (GL_RESCALE_NORMAL); ``light_model`` {ambient, local_viewer, two_side,
 color_control}; ``lights``: entry ``i`` is ``GL_LIGHTi``, enabled, with its
 position and spot direction set while the modelview is the identity (they are
-eye coordinates), omitted diffuse/specular left at GL_LIGHTi's defaults;
+eye coordinates; a 3-number position gets w = 1), omitted (or null)
+diffuse/specular left at GL_LIGHTi's defaults, no ``lights`` key: no light on;
 ``material`` (``GL_FRONT_AND_BACK``, or ``GL_FRONT`` only when
 ``back_material`` is given, which then goes to ``GL_BACK``). Depth test
 ``GL_LESS``, depth cleared to 1. ``geometry`` is ignored (the mesh comes as
