@@ -44,8 +44,13 @@ def scene_for(size: int):
 
     lights = [
         ds.Light(position=(1.0, 1.0, 1.0, 0.0)),
-        ds.Light(position=(2.0, 1.0, 3.0, 1.0), diffuse=(0.5, 0.4, 0.3), specular=(1.0, 1.0, 1.0),
-                 linear_attenuation=0.1, quadratic_attenuation=0.05),
+        ds.Light(
+            position=(2.0, 1.0, 3.0, 1.0),
+            diffuse=(0.5, 0.4, 0.3),
+            specular=(1.0, 1.0, 1.0),
+            linear_attenuation=0.1,
+            quadratic_attenuation=0.05,
+        ),
     ]
     m = ds.Material(diffuse=(0.5, 0.5, 0.5), specular=(1.0, 1.0, 1.0), shininess=25.0)
     return ds.Scene(viewport=ds.Viewport(size, size), lights=lights, material=m)
@@ -60,9 +65,15 @@ def numpy_args(scene, dtype):
     m = scene.material
     material = {k: c(getattr(m, k)) for k in m.colors} | {"shininess": float(m.shininess)}
     lights = [
-        dict(position=c(light.position), ambient=c(light.ambient), diffuse=c(light.diffuse),
-             specular=c(light.specular), kc=float(light.constant_attenuation),
-             kl=float(light.linear_attenuation), kq=float(light.quadratic_attenuation))
+        dict(
+            position=c(light.position),
+            ambient=c(light.ambient),
+            diffuse=c(light.diffuse),
+            specular=c(light.specular),
+            kc=float(light.constant_attenuation),
+            kl=float(light.linear_attenuation),
+            kq=float(light.quadratic_attenuation),
+        )
         for light in scene.lights
     ]
     p = scene.projection
@@ -149,25 +160,39 @@ def run_child(flags: str, size: int, repeat: int) -> dict:
 
 
 def report(results: dict, size: int) -> None:
-    print(f"diffshade forward benchmark, {size}x{size} analytic sphere, 1 directional + 1 "
-          "attenuated positional light, float32 (medians)")
+    print(
+        f"diffshade forward benchmark, {size}x{size} analytic sphere, 1 directional + 1 "
+        "attenuated positional light, float32 (medians)"
+    )
     for label, r in results.items():
         ms = {k: 1e3 * v for k, v in r.items() if k.endswith("_s")}
         print(f"\n[{label}]")
-        print(f"  render (fragments + shading)      {ms['render_s']:8.3f} ms   "
-              f"(compile {r['compile_render_s']:.2f} s)")
+        print(
+            f"  render (fragments + shading)      {ms['render_s']:8.3f} ms   "
+            f"(compile {r['compile_render_s']:.2f} s)"
+        )
         print(f"    shading on cached fragments     {ms['shade_s']:8.3f} ms")
         print(f"    fragments alone                 {ms['fragments_s']:8.3f} ms")
-        print(f"  NumPy float64 / float32           {ms['numpy64_s']:8.1f} / {ms['numpy32_s']:.1f} ms")
-        print(f"  speed-up over NumPy float64       {r['numpy64_s'] / r['render_s']:8.1f}x   "
-              f"(over float32 NumPy {r['numpy32_s'] / r['render_s']:.1f}x)")
-        print(f"  value+grad of L2 loss (material)  {ms['value_and_grad_s']:8.3f} ms   = "
-              f"{r['value_and_grad_s'] / r['render_s']:.2f}x the render")
-        print(f"    on cached fragments             {ms['value_and_grad_shade_s']:8.3f} ms   = "
-              f"{r['value_and_grad_shade_s'] / r['shade_s']:.2f}x the shading")
-        print(f"  copy of the image's bytes (JAX)   {ms['jax_copy_s']:8.3f} ms   render = "
-              f"{r['render_s'] / r['jax_copy_s']:.1f}x a copy (NumPy copy "
-              f"{ms['numpy_copy_s']:.3f} ms)")
+        print(
+            f"  NumPy float64 / float32           {ms['numpy64_s']:8.1f} / {ms['numpy32_s']:.1f} ms"
+        )
+        print(
+            f"  speed-up over NumPy float64       {r['numpy64_s'] / r['render_s']:8.1f}x   "
+            f"(over float32 NumPy {r['numpy32_s'] / r['render_s']:.1f}x)"
+        )
+        print(
+            f"  value+grad of L2 loss (material)  {ms['value_and_grad_s']:8.3f} ms   = "
+            f"{r['value_and_grad_s'] / r['render_s']:.2f}x the render"
+        )
+        print(
+            f"    on cached fragments             {ms['value_and_grad_shade_s']:8.3f} ms   = "
+            f"{r['value_and_grad_shade_s'] / r['shade_s']:.2f}x the shading"
+        )
+        print(
+            f"  copy of the image's bytes (JAX)   {ms['jax_copy_s']:8.3f} ms   render = "
+            f"{r['render_s'] / r['jax_copy_s']:.1f}x a copy (NumPy copy "
+            f"{ms['numpy_copy_s']:.3f} ms)"
+        )
         print(f"  max |diffshade - NumPy float64|   {r['numpy64_max_abs_difference']:.2e}")
 
 
@@ -190,14 +215,18 @@ def main() -> None:
     }
     report(results, args.size)
     if args.out:
-        meta = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-                "python": platform.python_version()}
+        meta = {
+            "machine": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+        }
         import jax  # noqa: PLC0415
 
         meta["jax"] = jax.__version__
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"meta": meta, "size": args.size, "results": results},
-                                       indent=2))
+        args.out.write_text(
+            json.dumps({"meta": meta, "size": args.size, "results": results}, indent=2)
+        )
 
 
 if __name__ == "__main__":

@@ -17,7 +17,10 @@ def tree_allclose(a, b, rtol=RTOL, atol=ATOL) -> bool:
     la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
     if len(la) != len(lb):
         return False
-    return all(np.allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol) for x, y in zip(la, lb, strict=True))
+    return all(
+        np.allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
+        for x, y in zip(la, lb, strict=True)
+    )
 
 
 def central_difference(f, x: jax.Array, h: float = 1e-6) -> jax.Array:
@@ -44,10 +47,16 @@ def rgb(scene_or_color) -> np.ndarray:
 # Shared parametrize lists: one light of each kind, and the switches.
 LIGHT_KINDS = {
     "directional": dict(position=(0.3, 0.5, 1.0, 0.0)),
-    "positional": dict(position=(1.0, 2.0, 3.0, 1.0), linear_attenuation=0.2,
-                       quadratic_attenuation=0.05),
-    "spot": dict(position=(0.0, 0.0, 4.0, 1.0), spot_direction=(0.0, 0.1, -1.0),
-                 spot_cutoff=40.0, spot_exponent=3.0, constant_attenuation=0.5),
+    "positional": dict(
+        position=(1.0, 2.0, 3.0, 1.0), linear_attenuation=0.2, quadratic_attenuation=0.05
+    ),
+    "spot": dict(
+        position=(0.0, 0.0, 4.0, 1.0),
+        spot_direction=(0.0, 0.1, -1.0),
+        spot_cutoff=40.0,
+        spot_exponent=3.0,
+        constant_attenuation=0.5,
+    ),
 }
 SPECULAR_MODELS = ("blinn", "phong")
 

@@ -12,8 +12,13 @@ import diffshade as ds
 
 
 def run(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "diffshade", *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "diffshade", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def test_demo_writes_the_lecture_sphere(tmp_path):
@@ -28,15 +33,20 @@ def test_demo_writes_the_lecture_sphere(tmp_path):
 
 
 def test_render_command(tmp_path):
-    scene = {"viewport": {"width": 40, "height": 30}, "lights": [{"position": [1, 1, 1, 0]}],
-             "material": {"specular": [1, 1, 1], "shininess": 20}}
+    scene = {
+        "viewport": {"width": 40, "height": 30},
+        "lights": [{"position": [1, 1, 1, 0]}],
+        "material": {"specular": [1, 1, 1], "shininess": 20},
+    }
     (tmp_path / "s.json").write_text(json.dumps(scene))
     r = run("render", "s.json", "-o", "out.exr", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "40x30" in r.stdout and "ms" in r.stdout
-    np.testing.assert_allclose(ds.read_image(tmp_path / "out.exr"),
-                               np.asarray(ds.render(ds.cast(ds.load_scene(scene), np.float32))),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        ds.read_image(tmp_path / "out.exr"),
+        np.asarray(ds.render(ds.cast(ds.load_scene(scene), np.float32))),
+        atol=1e-6,
+    )
 
 
 def test_render_errors_are_one_line_and_exit_2(tmp_path):

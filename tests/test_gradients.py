@@ -59,13 +59,27 @@ def expected_dead(name: str, light: ds.Light) -> bool:
 
 
 def base_scene(kind: str, specular_model: str, **kw) -> ds.Scene:
-    light = ds.Light(diffuse=(0.9, 0.7, 0.5), specular=(1.0, 0.9, 0.8), ambient=(0.1, 0.2, 0.3),
-                     **LIGHT_KINDS[kind])
-    m = ds.Material(ambient=(0.3, 0.2, 0.1), diffuse=(0.5, 0.4, 0.6), specular=(0.7, 0.5, 0.3),
-                    emission=(0.05, 0.02, 0.01), shininess=12.0)
-    return ds.Scene(lights=[light], material=m, specular_model=specular_model, clamp=False,
-                    light_model=ds.LightModel(ambient=(0.2, 0.1, 0.3), local_viewer=kind == "spot"),
-                    **kw)
+    light = ds.Light(
+        diffuse=(0.9, 0.7, 0.5),
+        specular=(1.0, 0.9, 0.8),
+        ambient=(0.1, 0.2, 0.3),
+        **LIGHT_KINDS[kind],
+    )
+    m = ds.Material(
+        ambient=(0.3, 0.2, 0.1),
+        diffuse=(0.5, 0.4, 0.6),
+        specular=(0.7, 0.5, 0.3),
+        emission=(0.05, 0.02, 0.01),
+        shininess=12.0,
+    )
+    return ds.Scene(
+        lights=[light],
+        material=m,
+        specular_model=specular_model,
+        clamp=False,
+        light_model=ds.LightModel(ambient=(0.2, 0.1, 0.3), local_viewer=kind == "spot"),
+        **kw,
+    )
 
 
 def random_params(rng, x0: np.ndarray, scene: ds.Scene, n: int) -> np.ndarray:
@@ -99,7 +113,11 @@ def away_from_kinks(scene: ds.Scene, P, n, margin=0.05) -> bool:
     pos = np.asarray(light.position)
     L = pos[:3] / pos[3] - P if light.positional else np.broadcast_to(pos[:3], P.shape)
     L = L / np.linalg.norm(L, axis=-1, keepdims=True)
-    V = -P / np.linalg.norm(P, axis=-1, keepdims=True) if scene.light_model.local_viewer else np.array([0, 0, 1.0])
+    V = (
+        -P / np.linalg.norm(P, axis=-1, keepdims=True)
+        if scene.light_model.local_viewer
+        else np.array([0, 0, 1.0])
+    )
     if np.any(np.sum(n * L, -1) < margin):
         return False
     H = L + V
@@ -137,7 +155,9 @@ def test_lighting_gradients_random_points(kind, specular_model):
     np.testing.assert_allclose(jf, jr, rtol=1e-11, atol=1e-12)
     scale = np.maximum(1.0, np.abs(np.asarray(jf)))
     err = np.abs(np.asarray(jf) - np.asarray(fd)) / scale
-    assert err.max() < 1e-6, f"forward-mode Jacobian vs central differences: max error {err.max():.2e}"
+    assert err.max() < 1e-6, (
+        f"forward-mode Jacobian vs central differences: max error {err.max():.2e}"
+    )
     # Every leaf the model lets matter has a nonzero gradient somewhere, and no other.
     names = leaf_names(scene)
     dead = {names[j] for j in range(len(names)) if np.all(np.asarray(jf)[:, :, j] == 0)}
@@ -158,8 +178,12 @@ def test_image_gradients_away_from_kinks(kind):
     fr = ds.fragments(scene)
     P = np.stack([np.asarray(c) for c in fr.position], -1)
     n = np.stack([np.asarray(c) for c in fr.normal], -1)
-    keep = np.array([bool(c) and away_from_kinks(scene, P[i:i + 1], n[i:i + 1], 0.05)
-                     for i, c in enumerate(np.asarray(fr.covered))])
+    keep = np.array(
+        [
+            bool(c) and away_from_kinks(scene, P[i : i + 1], n[i : i + 1], 0.05)
+            for i, c in enumerate(np.asarray(fr.covered))
+        ]
+    )
     assert keep.sum() >= 20
     idx = np.flatnonzero(keep)
 
@@ -177,11 +201,20 @@ def test_image_gradients_away_from_kinks(kind):
 def test_gradient_wrt_every_scene_leaf_is_finite():
     """Camera, geometry and modelview leaves get zero gradients (the geometry stage is not
     differentiated), never NaN; lighting leaves get nonzero ones."""
-    scene = ds.Scene(viewport=ds.Viewport(12, 12), lights=[ds.Light(position=(1, 1, 1, 1),
-                     linear_attenuation=0.1, spot_cutoff=60.0, spot_direction=(-1, -1, -1))],
-                     material=ds.Material(specular=(1, 1, 1), shininess=5.0),
-                     projection=ds.Perspective(50.0, 1.0, 1.0, 10.0),
-                     modelview=[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, -4], [0, 0, 0, 1]])
+    scene = ds.Scene(
+        viewport=ds.Viewport(12, 12),
+        lights=[
+            ds.Light(
+                position=(1, 1, 1, 1),
+                linear_attenuation=0.1,
+                spot_cutoff=60.0,
+                spot_direction=(-1, -1, -1),
+            )
+        ],
+        material=ds.Material(specular=(1, 1, 1), shininess=5.0),
+        projection=ds.Perspective(50.0, 1.0, 1.0, 10.0),
+        modelview=[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, -4], [0, 0, 0, 1]],
+    )
 
     def loss(s):
         return jnp.sum(ds.render(s) ** 2)
@@ -207,41 +240,130 @@ def kink_cases():
     cases = []
     for s in (0.0, 0.5, 1.0, 25.0):
         # n.L = 0 exactly: light perpendicular to the normal
-        cases.append((f"n.L=0,s={s}", ds.Scene(lights=[ds.Light(position=(1, 0, 0, 0))],
-                                                material=mat(s)), [0, 0, 0], [0, 0, 1]))
+        cases.append(
+            (
+                f"n.L=0,s={s}",
+                ds.Scene(lights=[ds.Light(position=(1, 0, 0, 0))], material=mat(s)),
+                [0, 0, 0],
+                [0, 0, 1],
+            )
+        )
         # n.H = 0 with n.L > 0: L = x, V = z, H = (x + z)/sqrt2, n = (x - z)/sqrt2
-        cases.append((f"n.H=0,s={s}", ds.Scene(lights=[ds.Light(position=(1, 0, 0, 0))],
-                                                material=mat(s)), [0, 0, 0], s45))
+        cases.append(
+            (
+                f"n.H=0,s={s}",
+                ds.Scene(lights=[ds.Light(position=(1, 0, 0, 0))], material=mat(s)),
+                [0, 0, 0],
+                s45,
+            )
+        )
         # R.V = 0 for the mirror model
-        cases.append((f"R.V=0,s={s}", ds.Scene(lights=[ds.Light(position=(1, 0, 1, 0))],
-                                                material=mat(s), specular_model="phong"),
-                      [0, 0, 0], [1, 0, 0]))
+        cases.append(
+            (
+                f"R.V=0,s={s}",
+                ds.Scene(
+                    lights=[ds.Light(position=(1, 0, 1, 0))],
+                    material=mat(s),
+                    specular_model="phong",
+                ),
+                [0, 0, 0],
+                [1, 0, 0],
+            )
+        )
         # grazing light
-        cases.append((f"grazing,s={s}", ds.Scene(lights=[ds.Light(position=(1, 0, 1e-9, 0))],
-                                                  material=mat(s)), [0, 0, 0], [0, 0, 1]))
+        cases.append(
+            (
+                f"grazing,s={s}",
+                ds.Scene(lights=[ds.Light(position=(1, 0, 1e-9, 0))], material=mat(s)),
+                [0, 0, 0],
+                [0, 0, 1],
+            )
+        )
         # light exactly at the point: zero-length L, zero distance
-        cases.append((f"light-at-point,s={s}", ds.Scene(lights=[ds.Light(
-            position=(0, 0, 0, 1), linear_attenuation=1.0)], material=mat(s)), [0, 0, 0], [0, 0, 1]))
+        cases.append(
+            (
+                f"light-at-point,s={s}",
+                ds.Scene(
+                    lights=[ds.Light(position=(0, 0, 0, 1), linear_attenuation=1.0)],
+                    material=mat(s),
+                ),
+                [0, 0, 0],
+                [0, 0, 1],
+            )
+        )
         # L + V = 0: zero-length half vector (light straight behind, normal facing it)
-        cases.append((f"H=0,s={s}", ds.Scene(lights=[ds.Light(position=(0, 0, -1, 0))],
-                                             material=mat(s)), [0, 0, 0], [0, 0, -1]))
+        cases.append(
+            (
+                f"H=0,s={s}",
+                ds.Scene(lights=[ds.Light(position=(0, 0, -1, 0))], material=mat(s)),
+                [0, 0, 0],
+                [0, 0, -1],
+            )
+        )
         # zero normal
-        cases.append((f"n=0,s={s}", ds.Scene(lights=[ds.Light(position=(1, 1, 1, 0))],
-                                             material=mat(s), specular_model="phong"),
-                      [0, 0, 0], [0, 0, 0]))
+        cases.append(
+            (
+                f"n=0,s={s}",
+                ds.Scene(
+                    lights=[ds.Light(position=(1, 1, 1, 0))],
+                    material=mat(s),
+                    specular_model="phong",
+                ),
+                [0, 0, 0],
+                [0, 0, 0],
+            )
+        )
         # local viewer with the point at the eye
-        cases.append((f"P=eye,s={s}", ds.Scene(lights=[ds.Light(position=(0, 0, 1, 0))],
-                                               material=mat(s),
-                                               light_model=ds.LightModel(local_viewer=True)),
-                      [0, 0, 0], [0, 0, 1]))
+        cases.append(
+            (
+                f"P=eye,s={s}",
+                ds.Scene(
+                    lights=[ds.Light(position=(0, 0, 1, 0))],
+                    material=mat(s),
+                    light_model=ds.LightModel(local_viewer=True),
+                ),
+                [0, 0, 0],
+                [0, 0, 1],
+            )
+        )
     for e in (0.0, 0.5, 2.0):
         # exactly on the spot cone (cutoff 90), and inside with -L.S = 0 base
-        cases.append((f"cone-edge,e={e}", ds.Scene(lights=[ds.Light(
-            position=(0, 0, 0, 1), spot_direction=(1, 0, 0), spot_cutoff=90.0, spot_exponent=e)],
-            material=mat(1.0)), [0, 0, -1], [0, 0, 1]))
-        cases.append((f"cone-axis,e={e}", ds.Scene(lights=[ds.Light(
-            position=(0, 0, 2, 1), spot_direction=(0, 0, -1), spot_cutoff=0.0, spot_exponent=e)],
-            material=mat(1.0)), [0, 0, 0], [0, 0, 1]))
+        cases.append(
+            (
+                f"cone-edge,e={e}",
+                ds.Scene(
+                    lights=[
+                        ds.Light(
+                            position=(0, 0, 0, 1),
+                            spot_direction=(1, 0, 0),
+                            spot_cutoff=90.0,
+                            spot_exponent=e,
+                        )
+                    ],
+                    material=mat(1.0),
+                ),
+                [0, 0, -1],
+                [0, 0, 1],
+            )
+        )
+        cases.append(
+            (
+                f"cone-axis,e={e}",
+                ds.Scene(
+                    lights=[
+                        ds.Light(
+                            position=(0, 0, 2, 1),
+                            spot_direction=(0, 0, -1),
+                            spot_cutoff=0.0,
+                            spot_exponent=e,
+                        )
+                    ],
+                    material=mat(1.0),
+                ),
+                [0, 0, 0],
+                [0, 0, 1],
+            )
+        )
     return cases
 
 
@@ -271,10 +393,13 @@ def test_gradients_finite_at_kinks(case):
 
 def test_gradients_finite_at_the_silhouette():
     """Pixel centers exactly on the silhouette (normal perpendicular to the view)."""
-    scene = ds.Scene(viewport=ds.Viewport(2, 1), geometry=ds.Sphere(0.5),
-                     projection=ds.Ortho(-1, 1, -1, 1, -10, 10),
-                     lights=[ds.Light(position=(0, 0, 1, 0))],
-                     material=ds.Material(specular=(1, 1, 1), shininess=0.5))
+    scene = ds.Scene(
+        viewport=ds.Viewport(2, 1),
+        geometry=ds.Sphere(0.5),
+        projection=ds.Ortho(-1, 1, -1, 1, -10, 10),
+        lights=[ds.Light(position=(0, 0, 1, 0))],
+        material=ds.Material(specular=(1, 1, 1), shininess=0.5),
+    )
     fr = ds.fragments(scene)
     assert np.all(np.asarray(fr.covered))
     np.testing.assert_allclose(np.abs(np.asarray(fr.normal.x)), 1.0)

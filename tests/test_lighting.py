@@ -90,28 +90,51 @@ def test_local_viewer_changes_the_half_vector():
         H = unit(*(L + V))
         np.testing.assert_allclose(got, [(n @ H) ** 20] * 3, rtol=1e-12)
     infinite = shade(scene([light], mat), P, n)
-    local = shade(scene([light], mat, light_model=ds.LightModel(ambient=BLACK, local_viewer=True)),
-                  P, n)
+    local = shade(
+        scene([light], mat, light_model=ds.LightModel(ambient=BLACK, local_viewer=True)), P, n
+    )
     assert abs(infinite[0] - local[0]) > 1e-3
 
 
 def test_monochrome_and_color_models():
-    light = ds.Light(position=(0.2, 0.4, 1, 0), diffuse=(0.9, 0.6, 0.3), specular=(1, 0.8, 0.5),
-                     ambient=(0.1, 0.2, 0.3))
-    mat = ds.Material(ambient=(0.3, 0.2, 0.1), diffuse=(0.4, 0.5, 0.6), specular=(0.7, 0.2, 0.9),
-                      emission=(0.05, 0.0, 0.1), shininess=12.0)
+    light = ds.Light(
+        position=(0.2, 0.4, 1, 0),
+        diffuse=(0.9, 0.6, 0.3),
+        specular=(1, 0.8, 0.5),
+        ambient=(0.1, 0.2, 0.3),
+    )
+    mat = ds.Material(
+        ambient=(0.3, 0.2, 0.1),
+        diffuse=(0.4, 0.5, 0.6),
+        specular=(0.7, 0.2, 0.9),
+        emission=(0.05, 0.0, 0.1),
+        shininess=12.0,
+    )
     lm = ds.LightModel(ambient=(0.2, 0.1, 0.3))
     P, n = [0, 0, 0], unit(0.1, 0.2, 1)
     color = shade(ds.Scene(lights=[light], material=mat, light_model=lm, clamp=False), P, n)
     # Each channel is the monochrome model with that channel's coefficients.
     for c in range(3):
-        pick = lambda v: v[c]  # noqa: E731
-        mono_light = ds.Light(position=(0.2, 0.4, 1, 0), diffuse=pick(light.diffuse),
-                              specular=pick(light.specular), ambient=pick(light.ambient))
-        mono_mat = ds.Material(**{k: pick(getattr(mat, k)) for k in mat.colors},
-                               shininess=mat.shininess)
-        mono = ds.Scene(lights=[mono_light], material=mono_mat, channels="mono", clamp=False,
-                        light_model=ds.LightModel(ambient=pick(lm.ambient)))
+
+        def pick(v, c=c):
+            return v[c]
+
+        mono_light = ds.Light(
+            position=(0.2, 0.4, 1, 0),
+            diffuse=pick(light.diffuse),
+            specular=pick(light.specular),
+            ambient=pick(light.ambient),
+        )
+        mono_mat = ds.Material(
+            **{k: pick(getattr(mat, k)) for k in mat.colors}, shininess=mat.shininess
+        )
+        mono = ds.Scene(
+            lights=[mono_light],
+            material=mono_mat,
+            channels="mono",
+            clamp=False,
+            light_model=ds.LightModel(ambient=pick(lm.ambient)),
+        )
         got = shade(mono, P, n)
         assert got.shape == (1,)
         np.testing.assert_allclose(got[0], color[c], rtol=1e-13)
@@ -122,19 +145,32 @@ def test_monochrome_and_color_models():
     np.testing.assert_allclose(color[0], want, rtol=1e-13)
 
 
-@pytest.mark.parametrize("d,kc,kl,kq", [(2.0, 1.0, 0.0, 0.0), (2.0, 1.0, 0.5, 0.25), (3.0, 0.0, 0.0, 1.0)])
+@pytest.mark.parametrize(
+    "d,kc,kl,kq", [(2.0, 1.0, 0.0, 0.0), (2.0, 1.0, 0.5, 0.25), (3.0, 0.0, 0.0, 1.0)]
+)
 def test_attenuation(d, kc, kl, kq):
     mat = ds.Material(ambient=(0.5, 0.5, 0.5), diffuse=(1, 1, 1))
-    light = ds.Light(position=(0, 0, d, 1), ambient=(0.2, 0.2, 0.2), constant_attenuation=kc,
-                     linear_attenuation=kl, quadratic_attenuation=kq)
+    light = ds.Light(
+        position=(0, 0, d, 1),
+        ambient=(0.2, 0.2, 0.2),
+        constant_attenuation=kc,
+        linear_attenuation=kl,
+        quadratic_attenuation=kq,
+    )
     got = shade(scene([light], mat, clamp=False), [0, 0, 0], [0, 0, 1])
     att = 1 / (kc + kl * d + kq * d * d)
     np.testing.assert_allclose(got, [att * (0.5 * 0.2 + 1.0)] * 3, rtol=1e-13)
     # The w of a position is divided out: (0, 0, 2d, 2) is the same point.
-    light2 = ds.Light(position=(0, 0, 2 * d, 2), ambient=(0.2, 0.2, 0.2), constant_attenuation=kc,
-                      linear_attenuation=kl, quadratic_attenuation=kq)
-    np.testing.assert_allclose(shade(scene([light2], mat, clamp=False), [0, 0, 0], [0, 0, 1]), got,
-                               rtol=1e-13)
+    light2 = ds.Light(
+        position=(0, 0, 2 * d, 2),
+        ambient=(0.2, 0.2, 0.2),
+        constant_attenuation=kc,
+        linear_attenuation=kl,
+        quadratic_attenuation=kq,
+    )
+    np.testing.assert_allclose(
+        shade(scene([light2], mat, clamp=False), [0, 0, 0], [0, 0, 1]), got, rtol=1e-13
+    )
 
 
 def test_directional_lights_are_not_attenuated():
@@ -144,8 +180,13 @@ def test_directional_lights_are_not_attenuated():
 
 
 def spot_scene(cutoff, exponent, **kw):
-    light = ds.Light(position=(0, 0, 5, 1), spot_direction=(0, 0, -2), spot_cutoff=cutoff,
-                     spot_exponent=exponent, **kw)
+    light = ds.Light(
+        position=(0, 0, 5, 1),
+        spot_direction=(0, 0, -2),
+        spot_cutoff=cutoff,
+        spot_exponent=exponent,
+        **kw,
+    )
     return scene([light], ds.Material(ambient=BLACK, diffuse=(1, 1, 1)), clamp=False)
 
 
@@ -165,16 +206,22 @@ def test_spot_inside_and_outside():
 def test_spot_at_the_cone_edge():
     """Cutoff 90 with the point exactly on the cone: inside (>=), so 0 ** e, with 0 ** 0 = 1."""
     for e, want in ((0.0, 1.0), (2.0, 0.0)):
-        light = ds.Light(position=(0, 0, 0, 1), spot_direction=(1, 0, 0), spot_cutoff=90.0,
-                         spot_exponent=e, ambient=(1, 1, 1))
+        light = ds.Light(
+            position=(0, 0, 0, 1),
+            spot_direction=(1, 0, 0),
+            spot_cutoff=90.0,
+            spot_exponent=e,
+            ambient=(1, 1, 1),
+        )
         s = scene([light], ds.Material(ambient=(1, 1, 1), diffuse=BLACK), clamp=False)
         np.testing.assert_allclose(shade(s, [0, 0, -1], [0, 0, 1]), [want] * 3)
         np.testing.assert_allclose(shade(s, [-0.01, 0, -1], [0, 0, 1]), [0.0] * 3)
 
 
 def test_spot_applies_to_directional_lights():
-    light = ds.Light(position=(0, 0, 1, 0), spot_direction=(0, 0, -1), spot_cutoff=45.0,
-                     spot_exponent=4.0)
+    light = ds.Light(
+        position=(0, 0, 1, 0), spot_direction=(0, 0, -1), spot_cutoff=45.0, spot_exponent=4.0
+    )
     s = scene([light], ds.Material(ambient=BLACK, diffuse=(1, 1, 1)))
     np.testing.assert_allclose(shade(s, [0, 0, 0], [0, 0, 1]), [1, 1, 1])
     light2 = ds.Light(position=(0, 0, 1, 0), spot_direction=(0, 1, -1), spot_cutoff=30.0)
@@ -185,8 +232,9 @@ def test_clamp():
     light = ds.Light(position=(0, 0, 1, 0), diffuse=(2.0, -1.0, 0.5))
     m = ds.Material(ambient=BLACK, diffuse=(1, 1, 1))
     np.testing.assert_allclose(shade(scene([light], m), [0, 0, 0], [0, 0, 1]), [1, 0, 0.5])
-    np.testing.assert_allclose(shade(scene([light], m, clamp=False), [0, 0, 0], [0, 0, 1]),
-                               [2, -1, 0.5])
+    np.testing.assert_allclose(
+        shade(scene([light], m, clamp=False), [0, 0, 0], [0, 0, 1]), [2, -1, 0.5]
+    )
 
 
 def test_separate_specular_color():
@@ -221,18 +269,30 @@ def test_no_highlight_on_the_unlit_side():
 def test_emission_and_ambient_without_lights():
     m = ds.Material(ambient=(0.5, 0.25, 1.0), emission=(0.1, 0.2, 0.3))
     s = ds.Scene(material=m, light_model=ds.LightModel(ambient=(0.2, 0.4, 0.1)))
-    np.testing.assert_allclose(shade(s, [0, 0, 0], [0, 0, 1]),
-                               [0.1 + 0.1, 0.2 + 0.1, 0.3 + 0.1], rtol=1e-13)
+    np.testing.assert_allclose(
+        shade(s, [0, 0, 0], [0, 0, 1]), [0.1 + 0.1, 0.2 + 0.1, 0.3 + 0.1], rtol=1e-13
+    )
 
 
 def test_terms_add_up_to_the_unclamped_color():
-    lights = [ds.Light(position=(0.3, 0.5, 1, 0)),
-              ds.Light(position=(1, 2, 3, 1), diffuse=(2, 1, 0.5), specular=(1, 1, 1),
-                       ambient=(0.3, 0.3, 0.3), linear_attenuation=0.2)]
-    m = ds.Material(diffuse=(0.6, 0.5, 0.4), specular=(1, 1, 1), shininess=8.0,
-                    emission=(0.1, 0, 0))
+    lights = [
+        ds.Light(position=(0.3, 0.5, 1, 0)),
+        ds.Light(
+            position=(1, 2, 3, 1),
+            diffuse=(2, 1, 0.5),
+            specular=(1, 1, 1),
+            ambient=(0.3, 0.3, 0.3),
+            linear_attenuation=0.2,
+        ),
+    ]
+    m = ds.Material(
+        diffuse=(0.6, 0.5, 0.4), specular=(1, 1, 1), shininess=8.0, emission=(0.1, 0, 0)
+    )
     s = ds.Scene(lights=lights, material=m)
-    P, n = np.array([[0.1, 0.2, 0.9], [0.5, -0.3, 0.7]]), np.array([[0.1, 0.2, 0.97], [0.5, -0.3, 0.8]])
+    P, n = (
+        np.array([[0.1, 0.2, 0.9], [0.5, -0.3, 0.7]]),
+        np.array([[0.1, 0.2, 0.97], [0.5, -0.3, 0.8]]),
+    )
     color, t = ds.lighting(s, P, n, terms=True)
     total = t.emission_ambient + sum(t.diffuse) + sum(t.specular)
     unclamped = ds.lighting(ds.Scene(lights=lights, material=m, clamp=False), P, n)

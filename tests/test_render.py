@@ -21,8 +21,9 @@ def centers(w, h, left=-1.5, right=1.5, bottom=-1.5, top=1.5):
 
 
 def covered(scene):
-    return np.asarray(ds.fragments(scene).covered).reshape(scene.viewport.height,
-                                                           scene.viewport.width)
+    return np.asarray(ds.fragments(scene).covered).reshape(
+        scene.viewport.height, scene.viewport.width
+    )
 
 
 def test_coverage_is_the_pixel_centers_inside_the_disk():
@@ -33,8 +34,11 @@ def test_coverage_is_the_pixel_centers_inside_the_disk():
 
 
 def test_background_is_the_clear_color_and_row_0_is_the_top():
-    s = ds.Scene(viewport=ds.Viewport(40, 40), clear_color=(0.1, 0.2, 0.3, 1.0),
-                 lights=[ds.Light(position=(0, 1, 0.1, 0))])
+    s = ds.Scene(
+        viewport=ds.Viewport(40, 40),
+        clear_color=(0.1, 0.2, 0.3, 1.0),
+        lights=[ds.Light(position=(0, 1, 0.1, 0))],
+    )
     img = np.asarray(ds.render(s))
     mask = covered(s)
     np.testing.assert_allclose(img[~mask], np.broadcast_to([0.1, 0.2, 0.3], img[~mask].shape))
@@ -50,9 +54,16 @@ def test_left_is_left():
 
 
 def test_matches_an_independent_numpy_renderer():
-    lights = [ds.Light(position=(1, 1, 1, 0)),
-              ds.Light(position=(2, 1, 3, 1), diffuse=(0.5, 0.4, 0.3), specular=(1, 1, 1),
-                       linear_attenuation=0.1, quadratic_attenuation=0.05)]
+    lights = [
+        ds.Light(position=(1, 1, 1, 0)),
+        ds.Light(
+            position=(2, 1, 3, 1),
+            diffuse=(0.5, 0.4, 0.3),
+            specular=(1, 1, 1),
+            linear_attenuation=0.1,
+            quadratic_attenuation=0.05,
+        ),
+    ]
     m = ds.Material(diffuse=(0.5, 0.4, 0.6), specular=(1, 0.9, 0.8), shininess=25.0)
     s = ds.Scene(viewport=ds.Viewport(64, 64), lights=lights, material=m)
     got = np.asarray(ds.render(s))
@@ -61,13 +72,24 @@ def test_matches_an_independent_numpy_renderer():
         return np.asarray(c, dtype=float)
 
     ref = numpy_reference.render(
-        64, 64, (-1.5, 1.5, -1.5, 1.5), 1.0,
+        64,
+        64,
+        (-1.5, 1.5, -1.5, 1.5),
+        1.0,
         {k: color(getattr(s.material, k)) for k in ("ambient", "diffuse", "specular", "emission")}
         | {"shininess": 25.0},
-        [dict(position=color(light.position), ambient=color(light.ambient),
-              diffuse=color(light.diffuse), specular=color(light.specular),
-              kc=float(light.constant_attenuation), kl=float(light.linear_attenuation),
-              kq=float(light.quadratic_attenuation)) for light in s.lights],
+        [
+            dict(
+                position=color(light.position),
+                ambient=color(light.ambient),
+                diffuse=color(light.diffuse),
+                specular=color(light.specular),
+                kc=float(light.constant_attenuation),
+                kl=float(light.linear_attenuation),
+                kq=float(light.quadratic_attenuation),
+            )
+            for light in s.lights
+        ],
         color(s.light_model.ambient),
     )
     np.testing.assert_allclose(got, ref, atol=1e-12)
@@ -79,8 +101,9 @@ def test_perspective_coverage():
     fovy, d, r = 30.0, 6.0, 1.0
     mv = np.eye(4)
     mv[:3, 3] = [0.3, -0.2, -d]
-    s = ds.Scene(viewport=ds.Viewport(w, h), projection=ds.Perspective(fovy, 1.0, 1.0, 20.0),
-                 modelview=mv)
+    s = ds.Scene(
+        viewport=ds.Viewport(w, h), projection=ds.Perspective(fovy, 1.0, 1.0, 20.0), modelview=mv
+    )
     t = math.tan(math.radians(fovy / 2))
     X, Y = centers(w, h, -t, t, -t, t)
     rays = np.stack([X, Y, -np.ones_like(X)], -1)
@@ -96,11 +119,18 @@ def test_frustum_equals_the_matching_perspective():
     mv = np.eye(4)
     mv[2, 3] = -4
     lights = [ds.Light(position=(1, 1, 2, 1))]
-    a = ds.Scene(viewport=ds.Viewport(32, 32), projection=ds.Perspective(40.0, 1.0, 2.0, 9.0),
-                 modelview=mv, lights=lights)
-    b = ds.Scene(viewport=ds.Viewport(32, 32),
-                 projection=ds.Frustum(-2 * t, 2 * t, -2 * t, 2 * t, 2.0, 9.0),
-                 modelview=mv, lights=lights)
+    a = ds.Scene(
+        viewport=ds.Viewport(32, 32),
+        projection=ds.Perspective(40.0, 1.0, 2.0, 9.0),
+        modelview=mv,
+        lights=lights,
+    )
+    b = ds.Scene(
+        viewport=ds.Viewport(32, 32),
+        projection=ds.Frustum(-2 * t, 2 * t, -2 * t, 2 * t, 2.0, 9.0),
+        modelview=mv,
+        lights=lights,
+    )
     np.testing.assert_allclose(ds.render(a), ds.render(b), atol=1e-12)
 
 
@@ -119,12 +149,18 @@ def test_scaled_modelview_and_normalize(normalize, scale):
     unless GL_NORMALIZE or GL_RESCALE_NORMAL restores unit length."""
     light = ds.Light(position=(0, 0, 1, 0))
     m = ds.Material(ambient=BLACK, diffuse=(1, 1, 1))
-    base = dict(viewport=ds.Viewport(33, 33), lights=[light], material=m,
-                light_model=ds.LightModel(ambient=BLACK), projection=ds.Ortho(-3, 3, -3, 3, -10, 10))
+    base = dict(
+        viewport=ds.Viewport(33, 33),
+        lights=[light],
+        material=m,
+        light_model=ds.LightModel(ambient=BLACK),
+        projection=ds.Ortho(-3, 3, -3, 3, -10, 10),
+    )
     big = ds.Scene(modelview=np.diag([2.0, 2.0, 2.0, 1.0]), normalize=normalize, **base)
     ref = ds.Scene(geometry=ds.Sphere(2.0), **base)
-    np.testing.assert_allclose(np.asarray(ds.render(big)), scale * np.asarray(ds.render(ref)),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(ds.render(big)), scale * np.asarray(ds.render(ref)), atol=1e-12
+    )
 
 
 def test_clipped_front_shows_the_back_face_and_two_sided_lighting_flips_it():
@@ -133,8 +169,13 @@ def test_clipped_front_shows_the_back_face_and_two_sided_lighting_flips_it():
     lit two-sided (its normal is negated)."""
     light = ds.Light(position=(0, 0, 1, 0))
     m = ds.Material(ambient=BLACK, diffuse=(1, 1, 1))
-    kw = dict(viewport=ds.Viewport(31, 31), lights=[light], material=m,
-              light_model=ds.LightModel(ambient=BLACK), projection=ds.Ortho(-1.5, 1.5, -1.5, 1.5, -0.5, 10))
+    kw = dict(
+        viewport=ds.Viewport(31, 31),
+        lights=[light],
+        material=m,
+        light_model=ds.LightModel(ambient=BLACK),
+        projection=ds.Ortho(-1.5, 1.5, -1.5, 1.5, -0.5, 10),
+    )
     one = ds.Scene(**kw)
     two = ds.Scene(**(kw | {"light_model": ds.LightModel(ambient=BLACK, two_side=True)}))
     fr = ds.fragments(one)
@@ -144,11 +185,20 @@ def test_clipped_front_shows_the_back_face_and_two_sided_lighting_flips_it():
     assert np.array_equal(back, want_back)
     a, b = np.asarray(ds.render(one)), np.asarray(ds.render(two))
     assert np.all(a[back] == 0)
-    np.testing.assert_allclose(b[back][:, 0], np.sqrt(np.clip(1 - X**2 - Y**2, 0, 1))[back], atol=1e-12)
+    np.testing.assert_allclose(
+        b[back][:, 0], np.sqrt(np.clip(1 - X**2 - Y**2, 0, 1))[back], atol=1e-12
+    )
     np.testing.assert_allclose(a[~back], b[~back])
     # A back material shows only there.
-    bm = ds.Scene(**(kw | {"light_model": ds.LightModel(ambient=BLACK, two_side=True),
-                           "back_material": ds.Material(ambient=BLACK, diffuse=(0, 1, 0))}))
+    bm = ds.Scene(
+        **(
+            kw
+            | {
+                "light_model": ds.LightModel(ambient=BLACK, two_side=True),
+                "back_material": ds.Material(ambient=BLACK, diffuse=(0, 1, 0)),
+            }
+        )
+    )
     c = np.asarray(ds.render(bm))
     np.testing.assert_allclose(c[back][:, 0], 0.0)
     np.testing.assert_allclose(c[back][:, 1], b[back][:, 1])
@@ -172,9 +222,11 @@ def test_near_greater_than_far_sees_the_far_side():
 
 def test_shade_reuses_fragments():
     s1 = ds.lecture_scene(geometry=ds.Sphere(), viewport=ds.Viewport(48, 48))
-    s2 = ds.lecture_scene(geometry=ds.Sphere(), viewport=ds.Viewport(48, 48),
-                          material=ds.Material(diffuse=(0.9, 0.1, 0.2), specular=(0.3, 0.3, 0.3),
-                                               shininess=5.0))
+    s2 = ds.lecture_scene(
+        geometry=ds.Sphere(),
+        viewport=ds.Viewport(48, 48),
+        material=ds.Material(diffuse=(0.9, 0.1, 0.2), specular=(0.3, 0.3, 0.3), shininess=5.0),
+    )
     fr = ds.fragments(s1)
     np.testing.assert_allclose(ds.shade(s2, fr), ds.render(s2), atol=1e-14)
     compact = fr.compact()
@@ -183,13 +235,22 @@ def test_shade_reuses_fragments():
 
 
 def test_terms_images():
-    s = ds.Scene(viewport=ds.Viewport(24, 24), clamp=False,
-                 lights=[ds.Light(position=(1, 1, 1, 0)), ds.Light(position=(-1, 0, 1, 0), diffuse=(0, 0, 1))],
-                 material=ds.Material(specular=(1, 1, 1), shininess=10.0))
+    s = ds.Scene(
+        viewport=ds.Viewport(24, 24),
+        clamp=False,
+        lights=[
+            ds.Light(position=(1, 1, 1, 0)),
+            ds.Light(position=(-1, 0, 1, 0), diffuse=(0, 0, 1)),
+        ],
+        material=ds.Material(specular=(1, 1, 1), shininess=10.0),
+    )
     img, t = ds.render(s, terms=True)
-    np.testing.assert_allclose(t.emission_ambient + sum(t.diffuse) + sum(t.specular), img,
-                               atol=1e-14)
-    assert np.asarray(t.diffuse[1])[..., :2].max() == 0 and np.asarray(t.diffuse[1])[..., 2].max() > 0
+    np.testing.assert_allclose(
+        t.emission_ambient + sum(t.diffuse) + sum(t.specular), img, atol=1e-14
+    )
+    assert (
+        np.asarray(t.diffuse[1])[..., :2].max() == 0 and np.asarray(t.diffuse[1])[..., 2].max() > 0
+    )
 
 
 def test_mono_render_has_one_channel():

@@ -35,7 +35,12 @@ def test_gl_defaults():
     assert [float(getattr(p, k)) for k in p.keys] == [-1.5, 1.5, -1.5, 1.5, -10.0, 10.0]
     assert isinstance(s.geometry, ds.Sphere) and float(s.geometry.radius) == 1.0
     assert (s.shade_model, s.specular_model, s.channels, s.clamp, s.normalize) == (
-        "smooth", "blinn", "rgb", True, False)
+        "smooth",
+        "blinn",
+        "rgb",
+        True,
+        False,
+    )
     assert s.back_material is None
 
 
@@ -55,7 +60,11 @@ def test_light_i_takes_gl_lighti_defaults():
 def test_lecture_reshape_widens_by_aspect():
     wide = ds.Scene(viewport=ds.Viewport(1000, 500)).projection
     assert [float(wide.left), float(wide.right), float(wide.bottom), float(wide.top)] == [
-        -3.0, 3.0, -1.5, 1.5]
+        -3.0,
+        3.0,
+        -1.5,
+        1.5,
+    ]
     tall = ds.Scene(viewport=ds.Viewport(250, 500)).projection
     assert [float(tall.bottom), float(tall.top)] == [-3.0, 3.0]
 
@@ -93,7 +102,10 @@ def test_negative_colors_are_legal():
         (lambda: ds.Light(position=(1, 2, 3)), r"Light.position takes 4 numbers"),
         (lambda: ds.Light(position=(0, 0, 0, 0)), r"directional light .* nonzero direction"),
         (lambda: ds.Light(position=(1, 0, np.inf, 1)), r"Light.position must be finite"),
-        (lambda: ds.Light(spot_direction=(0, 0, 0), spot_cutoff=30.0), r"spot_direction must be nonzero"),
+        (
+            lambda: ds.Light(spot_direction=(0, 0, 0), spot_cutoff=30.0),
+            r"spot_direction must be nonzero",
+        ),
         (lambda: ds.Viewport(0, 10), r"Viewport.width must be an integer in \[1, 16384\]"),
         (lambda: ds.Viewport(10, 2.5), r"Viewport.height must be an integer"),
         (lambda: ds.Ortho(1, 1, -1, 1, -1, 1), r"Ortho.left and Ortho.right must differ"),
@@ -108,7 +120,10 @@ def test_negative_colors_are_legal():
         (lambda: ds.Scene(modelview=np.diag([1, 1, 0, 1.0])), r"must be invertible"),
         (lambda: ds.Scene(modelview=np.full((4, 4), np.nan)), r"Scene.modelview must be finite"),
         (lambda: ds.Scene(material="red"), r"Scene.material must be a Material"),
-        (lambda: ds.LightModel(color_control="separate"), r"LightModel.color_control must be one of"),
+        (
+            lambda: ds.LightModel(color_control="separate"),
+            r"LightModel.color_control must be one of",
+        ),
     ],
 )
 def test_bad_input_names_the_field(build, match):
@@ -125,19 +140,49 @@ def test_near_greater_than_far_is_legal_for_ortho():
 
 
 LECTURE_JSON = {
-    "viewport": {"width": 500, "height": 500}, "clear_color": [0, 0, 0, 0],
-    "projection": {"type": "ortho", "left": -1.5, "right": 1.5, "bottom": -1.5, "top": 1.5,
-                   "near": -10, "far": 10},
+    "viewport": {"width": 500, "height": 500},
+    "clear_color": [0, 0, 0, 0],
+    "projection": {
+        "type": "ortho",
+        "left": -1.5,
+        "right": 1.5,
+        "bottom": -1.5,
+        "top": 1.5,
+        "near": -10,
+        "far": 10,
+    },
     "modelview": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
-    "shade_model": "phong", "specular_model": "blinn", "channels": "rgb", "clamp": True,
-    "light_model": {"ambient": [0.2, 0.2, 0.2, 1], "local_viewer": False, "two_side": False,
-                    "color_control": "single_color"},
-    "lights": [{"position": [1, 1, 1, 0], "ambient": [0, 0, 0, 1], "diffuse": [1, 1, 1, 1],
-                "specular": [1, 1, 1, 1], "spot_direction": [0, 0, -1], "spot_exponent": 0,
-                "spot_cutoff": 180, "constant_attenuation": 1, "linear_attenuation": 0,
-                "quadratic_attenuation": 0}],
-    "material": {"ambient": [0.2, 0.2, 0.2, 1], "diffuse": [0.5, 0.5, 0.5, 1],
-                 "specular": [1, 1, 1, 1], "emission": [0, 0, 0, 1], "shininess": 25},
+    "shade_model": "phong",
+    "specular_model": "blinn",
+    "channels": "rgb",
+    "clamp": True,
+    "light_model": {
+        "ambient": [0.2, 0.2, 0.2, 1],
+        "local_viewer": False,
+        "two_side": False,
+        "color_control": "single_color",
+    },
+    "lights": [
+        {
+            "position": [1, 1, 1, 0],
+            "ambient": [0, 0, 0, 1],
+            "diffuse": [1, 1, 1, 1],
+            "specular": [1, 1, 1, 1],
+            "spot_direction": [0, 0, -1],
+            "spot_exponent": 0,
+            "spot_cutoff": 180,
+            "constant_attenuation": 1,
+            "linear_attenuation": 0,
+            "quadratic_attenuation": 0,
+        }
+    ],
+    "material": {
+        "ambient": [0.2, 0.2, 0.2, 1],
+        "diffuse": [0.5, 0.5, 0.5, 1],
+        "specular": [1, 1, 1, 1],
+        "emission": [0, 0, 0, 1],
+        "shininess": 25,
+    },
     "geometry": {"type": "sphere", "radius": 1.0},
 }
 
@@ -159,8 +204,12 @@ def test_json_round_trip(tmp_path, channels):
         viewport=ds.Viewport(64, 48),
         projection=ds.Perspective(40.0, 4 / 3, 1.0, 20.0),
         modelview=[[1, 0, 0, 0.1], [0, 1, 0, -0.2], [0, 0, 1, -5], [0, 0, 0, 1]],
-        lights=[ds.Light(position=(1, 2, 3, 1), spot_cutoff=30.0, spot_exponent=2.0,
-                         linear_attenuation=0.1), ds.Light(position=(0, 1, 0, 0), diffuse=0.5)],
+        lights=[
+            ds.Light(
+                position=(1, 2, 3, 1), spot_cutoff=30.0, spot_exponent=2.0, linear_attenuation=0.1
+            ),
+            ds.Light(position=(0, 1, 0, 0), diffuse=0.5),
+        ],
         material=ds.Material(diffuse=0.3, shininess=12.0),
         back_material=ds.Material(diffuse=0.7),
         light_model=ds.LightModel(two_side=True, local_viewer=True),
@@ -178,11 +227,21 @@ def test_json_round_trip(tmp_path, channels):
 @pytest.mark.parametrize(
     "d,match",
     [
-        ({"material": {"shinyness": 3}}, r"material: unknown key 'shinyness' \(did you mean 'shininess'\?\); allowed keys: ambient, diffuse, emission, shininess, specular"),
-        ({"lights": [{"positon": [0, 0, 1, 0]}]}, r"lights\[0\]: unknown key 'positon' \(did you mean 'position'\?\)"),
+        (
+            {"material": {"shinyness": 3}},
+            r"material: unknown key 'shinyness' \(did you mean 'shininess'\?\); "
+            r"allowed keys: ambient, diffuse, emission, shininess, specular",
+        ),
+        (
+            {"lights": [{"positon": [0, 0, 1, 0]}]},
+            r"lights\[0\]: unknown key 'positon' \(did you mean 'position'\?\)",
+        ),
         ({"colour": 1}, r"scene: unknown key 'colour'"),
         ({"lights": [{}, {"spot_cutoff": 120}]}, r"lights\[1\]: Light.spot_cutoff must be in"),
-        ({"projection": {"type": "fisheye"}}, r"projection.type must be one of ortho, frustum, perspective"),
+        (
+            {"projection": {"type": "fisheye"}},
+            r"projection.type must be one of ortho, frustum, perspective",
+        ),
         ({"projection": {"type": "perspective", "fov": 40}}, r"projection: unknown key 'fov'"),
         ({"geometry": {"type": "cube"}}, r"geometry.type must be one of"),
         ({"viewport": {"width": -3}}, r"viewport: Viewport.width must be an integer"),

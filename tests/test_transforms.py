@@ -11,14 +11,22 @@ import diffshade as ds
 
 
 def scene():
-    return ds.Scene(viewport=ds.Viewport(20, 16),
-                    lights=[ds.Light(position=(1, 1, 1, 0)),
-                            ds.Light(position=(-1, 2, 2, 1), diffuse=(0.4, 0.5, 0.6),
-                                     specular=(1, 1, 1), quadratic_attenuation=0.1,
-                                     spot_cutoff=45.0, spot_direction=(0.3, -0.6, -0.6),
-                                     spot_exponent=2.0)],
-                    material=ds.Material(diffuse=(0.6, 0.3, 0.2), specular=(1, 1, 1),
-                                         shininess=30.0))
+    return ds.Scene(
+        viewport=ds.Viewport(20, 16),
+        lights=[
+            ds.Light(position=(1, 1, 1, 0)),
+            ds.Light(
+                position=(-1, 2, 2, 1),
+                diffuse=(0.4, 0.5, 0.6),
+                specular=(1, 1, 1),
+                quadratic_attenuation=0.1,
+                spot_cutoff=45.0,
+                spot_direction=(0.3, -0.6, -0.6),
+                spot_exponent=2.0,
+            ),
+        ],
+        material=ds.Material(diffuse=(0.6, 0.3, 0.2), specular=(1, 1, 1), shininess=30.0),
+    )
 
 
 def loss(s):
@@ -48,8 +56,9 @@ def test_vmap_matches_a_loop():
     shin = jnp.array([1.0, 10.0, 100.0])
 
     def one(d, sh):
-        return ds.render(eqx.tree_at(lambda t: (t.material.diffuse, t.material.shininess), s,
-                                     (d, sh)))
+        return ds.render(
+            eqx.tree_at(lambda t: (t.material.diffuse, t.material.shininess), s, (d, sh))
+        )
 
     batched = jax.vmap(one)(diffuse, shin)
     for i in range(3):
@@ -65,5 +74,7 @@ def test_jvp_matches_grad():
 
     _, jvp = eqx.filter_jvp(f, (s.material,), (tangent,))
     g = eqx.filter_grad(f)(s.material)
-    dot = sum(jnp.sum(a * b) for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(tangent), strict=True))
+    dot = sum(
+        jnp.sum(a * b) for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(tangent), strict=True)
+    )
     np.testing.assert_allclose(jvp, dot, rtol=1e-11)
