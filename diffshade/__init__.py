@@ -9,6 +9,7 @@ One flat namespace: scene classes (:class:`Scene`, :class:`Material`,
 from importlib.metadata import PackageNotFoundError, version
 
 from ._geometry import Fragments as Fragments
+from ._geometry import MeshFragments as MeshFragments
 from ._io import ImageFileError as ImageFileError
 from ._io import MissingImageError as MissingImageError
 from ._io import load_scene as load_scene
@@ -20,6 +21,11 @@ from ._io import scene_to_dict as scene_to_dict
 from ._io import to_8bit as to_8bit
 from ._io import write_image as write_image
 from ._lighting import Terms as Terms
+from ._mesh import GlutSphere as GlutSphere
+from ._mesh import Icosphere as Icosphere
+from ._mesh import Mesh as Mesh
+from ._mesh import MeshData as MeshData
+from ._mesh import UVSphere as UVSphere
 from ._render import fragments as fragments
 from ._render import lighting as lighting
 from ._render import render as render
@@ -35,6 +41,7 @@ from ._scene import Scene as Scene
 from ._scene import Sphere as Sphere
 from ._scene import Viewport as Viewport
 from ._scene import cast as cast
+from ._scene import lecture_diffuse as lecture_diffuse
 from ._scene import lecture_ortho as lecture_ortho
 from ._scene import lecture_scene as lecture_scene
 from ._xla import set_cpu_flags as set_cpu_flags

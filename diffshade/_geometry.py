@@ -8,6 +8,8 @@ pass through ``stop_gradient``, so their gradients are zero (finite), never NaN.
 
 from __future__ import annotations
 
+from typing import Any, ClassVar, Self
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -19,54 +21,81 @@ from ._safe import Vec3, dot, normalize
 from ._scene import Ortho, Scene, Sphere
 
 
-class Fragments(eqx.Module):
-    """Per-pixel surface samples for per-pixel lighting.
+class _PixelSet(eqx.Module):
+    """Per-pixel arrays of one length ``n``: the whole image, or its covered pixels."""
 
-    ``position`` and ``normal`` are eye-space :class:`Vec3` of arrays of shape
-    ``(n,)``; ``normal`` is OpenGL's lighting normal (the object normal times the
-    inverse transpose of the modelview, then GL_NORMALIZE / GL_RESCALE_NORMAL if
-    asked), not yet flipped for back faces. ``back`` marks back-facing samples
-    (by window winding, as OpenGL decides), ``covered`` the pixels the geometry
-    covers. ``pixels`` holds each sample's flat pixel index (row-major from the
-    top row); ``None`` means sample ``k`` is pixel ``k`` of the whole image.
-    """
-
-    position: Vec3
-    normal: Vec3
     back: Bool[Array, " n"]
     covered: Bool[Array, " n"]
     pixels: Int[Array, " n"] | None
     height: int = eqx.field(static=True)
     width: int = eqx.field(static=True)
 
+    per_pixel: ClassVar[tuple[str, ...]] = ("back", "covered")
+
     @property
     def size(self) -> int:
         return int(self.covered.shape[0])
 
-    def compact(self) -> Fragments:
-        """Only the covered samples (needs concrete fragments, not traced ones)."""
+    def compact(self) -> Self:
+        """Only the covered pixels (needs concrete fragments, not traced ones)."""
         keep = np.flatnonzero(np.asarray(self.covered))
         pixels = keep if self.pixels is None else np.asarray(self.pixels)[keep]
         idx = jnp.asarray(keep)
-        take = lambda v: Vec3(*(c[idx] for c in v))  # noqa: E731
-        return Fragments(
-            position=take(self.position),
-            normal=take(self.normal),
-            back=self.back[idx],
-            covered=self.covered[idx],
-            pixels=jnp.asarray(pixels, dtype=jnp.int32),
-            height=self.height,
-            width=self.width,
+
+        def take(x: Any) -> Any:
+            return jax.tree.map(lambda a: a[idx], x)
+
+        out = eqx.tree_at(
+            lambda f: f.pixels, self, jnp.asarray(pixels, jnp.int32), is_leaf=lambda x: x is None
         )
+        for name in self.per_pixel:
+            out = eqx.tree_at(lambda f, name=name: getattr(f, name), out, take(getattr(self, name)))
+        return out
 
     def to_image(self, values: Float[Array, "n c"], background: Float[Array, " c"]) -> Array:
-        """Place per-sample values into an ``(height, width, c)`` image over ``background``."""
+        """Place per-pixel values into an ``(height, width, c)`` image over ``background``."""
         c = values.shape[-1]
         values = jnp.where(self.covered[:, None], values, background)
         if self.pixels is None:
             return values.reshape(self.height, self.width, c)
         image = jnp.broadcast_to(background, (self.height * self.width, c))
         return image.at[self.pixels].set(values).reshape(self.height, self.width, c)
+
+
+class Fragments(_PixelSet):
+    """Per-pixel surface samples, lit per pixel (the analytic sphere; meshes in
+    ``"phong"`` shading).
+
+    ``position`` and ``normal`` are eye-space :class:`Vec3` of arrays of shape
+    ``(n,)``; ``normal`` is OpenGL's lighting normal (the object normal times the
+    inverse transpose of the modelview, then GL_NORMALIZE / GL_RESCALE_NORMAL if
+    asked), not yet flipped for back faces. ``back`` marks back-facing samples (by
+    window winding, as OpenGL decides), ``covered`` the pixels the geometry covers.
+    ``pixels`` holds each sample's flat pixel index (row-major from the top row);
+    ``None`` means sample ``k`` is pixel ``k`` of the whole image.
+    """
+
+    position: Vec3
+    normal: Vec3
+
+    per_pixel: ClassVar[tuple[str, ...]] = ("back", "covered", "position", "normal")
+
+
+class MeshFragments(_PixelSet):
+    """A rasterized mesh, lit per vertex (``"smooth"`` and ``"flat"`` shading).
+
+    ``position`` and ``normal`` are the mesh's eye-space vertices and lighting normals,
+    :class:`Vec3` of ``(V,)`` arrays. Per pixel, ``vertex`` holds the three vertex
+    indices of the triangle it sees (the last is the provoking vertex) and ``weight``
+    their perspective-correct barycentric weights.
+    """
+
+    position: Vec3
+    normal: Vec3
+    vertex: tuple[Int[Array, " n"], Int[Array, " n"], Int[Array, " n"]]
+    weight: tuple[Float[Array, " n"], Float[Array, " n"], Float[Array, " n"]]
+
+    per_pixel: ClassVar[tuple[str, ...]] = ("back", "covered", "vertex", "weight")
 
 
 def inverse3(m: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
@@ -160,4 +189,91 @@ def sphere_fragments(scene: Scene) -> Fragments:
         pixels=None,
         height=scene.viewport.height,
         width=scene.viewport.width,
+    )
+
+
+def window_coordinates(scene: Scene, P: Vec3) -> tuple[Array, Array]:
+    """Eye-space points to window ``(x, y, depth)`` and ``1 / w_clip``, in float32 as
+    OpenGL computes them."""
+    f32 = jnp.float32
+    proj = scene.projection.matrix().astype(f32)
+    p = Vec3(*(c.astype(f32) for c in P))
+    clip = [proj[i, 0] * p.x + proj[i, 1] * p.y + proj[i, 2] * p.z + proj[i, 3] for i in range(4)]
+    inv_w = 1 / clip[3]
+    vp = scene.viewport
+    x = (clip[0] * inv_w + 1) * (vp.width / 2)
+    y = (clip[1] * inv_w + 1) * (vp.height / 2)
+    z = (clip[2] * inv_w + 1) / 2
+    return jnp.stack([x, y, z], -1), inv_w
+
+
+def mesh_fragments(scene: Scene) -> Fragments | MeshFragments:
+    """Rasterize the scene's mesh (OpenGL's rules, see ``_raster``) once.
+
+    For ``"smooth"`` and ``"flat"`` shading, returns :class:`MeshFragments` (lighting
+    per vertex); for ``"phong"``, :class:`Fragments` whose normals are the interpolated
+    vertex normals, renormalized to their interpolated length (unit for unit vertex
+    normals, so a scaled modelview without GL_NORMALIZE shortens them as it does for
+    the analytic sphere).
+    """
+    from ._raster import rasterize  # noqa: PLC0415
+
+    mesh = scene.geometry.mesh()  # type: ignore[attr-defined]
+    scene = jax.lax.stop_gradient(scene)
+    dtype = scene.dtype
+    mv = scene.modelview.astype(dtype)
+    v = Vec3.of(jnp.asarray(mesh.vertices.T, dtype))
+    P = apply3(mv[:3, :3], v) + Vec3(mv[0, 3], mv[1, 3], mv[2, 3])
+    n = eye_normals(scene, Vec3.of(jnp.asarray(mesh.normals.T, dtype)))
+    window, inv_w = window_coordinates(scene, P)
+    if not isinstance(window, jax.core.Tracer) and not bool(jnp.all(inv_w > 0)):
+        raise ValueError(
+            "Scene.geometry: part of the mesh is at or behind the eye plane (w <= 0), "
+            "which this rasterizer does not clip; move it in front of the camera"
+        )
+    vp = scene.viewport
+    npix = vp.width * vp.height
+    triangles = np.asarray(mesh.triangles)
+
+    def host(window: np.ndarray, inv_w: np.ndarray) -> tuple[np.ndarray, ...]:
+        tri, w, back = rasterize(window, inv_w, triangles, vp.width, vp.height)
+        return tri, w.astype(np.dtype(dtype)), back
+
+    shapes = (
+        jax.ShapeDtypeStruct((npix,), jnp.int32),
+        jax.ShapeDtypeStruct((npix, 3), dtype),
+        jax.ShapeDtypeStruct((npix,), jnp.bool_),
+    )
+    tri, w, back = jax.pure_callback(host, shapes, window, inv_w, vmap_method="sequential")
+    covered = tri >= 0
+    corners = jnp.asarray(triangles)[jnp.where(covered, tri, 0)]
+    vertex = (corners[:, 0], corners[:, 1], corners[:, 2])
+    weight = (w[:, 0], w[:, 1], w[:, 2])
+    if scene.shade_model != "phong":
+        return MeshFragments(
+            position=P,
+            normal=n,
+            vertex=vertex,
+            weight=weight,
+            back=back,
+            covered=covered,
+            pixels=None,
+            height=vp.height,
+            width=vp.width,
+        )
+
+    def interpolate(a: Array) -> Array:
+        return sum(wk * a[vk] for wk, vk in zip(weight, vertex, strict=True))
+
+    Pp = Vec3(*(interpolate(c) for c in P))
+    length = interpolate(jnp.sqrt(dot(n, n)))
+    npix_n = normalize(Vec3(*(interpolate(c) for c in n))).scale(length)
+    return Fragments(
+        position=Pp,
+        normal=npix_n,
+        back=back,
+        covered=covered,
+        pixels=None,
+        height=vp.height,
+        width=vp.width,
     )

@@ -162,15 +162,37 @@ def lighting_terms(
     return Terms(base, tuple(diffuse), tuple(specular))
 
 
-def combine(terms: Terms, *, clamp: bool = True, color_control: str = "single_color") -> Array:
-    """The final color from the terms: GL_SINGLE_COLOR or GL_SEPARATE_SPECULAR_COLOR."""
+def vertex_colors(
+    terms: Terms, *, clamp: bool = True, color_control: str = "single_color"
+) -> tuple[Array, Array | None]:
+    """OpenGL's primary and secondary colors, each clamped where GL clamps them.
+
+    With GL_SINGLE_COLOR the secondary color is folded into the primary (returned as
+    ``None``); with GL_SEPARATE_SPECULAR_COLOR it holds the specular sum. Under
+    Gouraud shading these are what is interpolated, separately.
+    """
     primary = terms.emission_ambient + sum(terms.diffuse, jnp.zeros_like(terms.emission_ambient))
     secondary = sum(terms.specular, jnp.zeros_like(primary))
-    if not clamp:
-        return primary + secondary
     if color_control == "separate_specular_color":
-        return clamp01(clamp01(primary) + clamp01(secondary))
-    return clamp01(primary + secondary)
+        return (clamp01(primary), clamp01(secondary)) if clamp else (primary, secondary)
+    total = primary + secondary
+    return (clamp01(total) if clamp else total), None
+
+
+def color_sum(primary: Array, secondary: Array | None, *, clamp: bool = True) -> Array:
+    """The fragment color: ``primary + secondary``, clamped (GL's color sum, 3.9)."""
+    if secondary is None:
+        return primary
+    total = primary + secondary
+    return clamp01(total) if clamp else total
+
+
+def combine(terms: Terms, *, clamp: bool = True, color_control: str = "single_color") -> Array:
+    """The final color from the terms at one point: GL_SINGLE_COLOR gives
+    ``clamp(primary + secondary)``, GL_SEPARATE_SPECULAR_COLOR
+    ``clamp(clamp(primary) + clamp(secondary))``."""
+    primary, secondary = vertex_colors(terms, clamp=clamp, color_control=color_control)
+    return color_sum(primary, secondary, clamp=clamp)
 
 
 def clamp01(c: Array) -> Array:

@@ -14,8 +14,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._geometry import Fragments, sphere_fragments
-from ._lighting import Terms, channel, combine, lighting_terms
+from ._geometry import Fragments, MeshFragments, mesh_fragments, sphere_fragments
+from ._lighting import Terms, channel, color_sum, combine, lighting_terms, vertex_colors
 from ._safe import Vec3
 from ._scene import Material, Scene, Sphere
 
@@ -29,6 +29,8 @@ def fragments(scene: Scene) -> Fragments:
     """
     if isinstance(scene.geometry, Sphere):
         return sphere_fragments(scene)
+    if hasattr(scene.geometry, "mesh"):
+        return mesh_fragments(scene)
     raise ValueError(f"Scene.geometry: no renderer for {type(scene.geometry).__name__}")
 
 
@@ -49,11 +51,9 @@ def _sided(scene: Scene, frags: Fragments) -> tuple[Vec3, Material]:
     return n, material
 
 
-def shade_samples(scene: Scene, frags: Fragments) -> tuple[Float[Array, "n c"], Terms]:
-    """Colors (clamped as the scene says) and the unclamped terms of every sample."""
-    n, material = _sided(scene, frags)
+def _light(scene: Scene, P: Vec3, n: Vec3, material: Material) -> tuple[Array, Terms]:
     terms = lighting_terms(
-        frags.position,
+        P,
         n,
         material,
         scene.lights,
@@ -63,6 +63,55 @@ def shade_samples(scene: Scene, frags: Fragments) -> tuple[Float[Array, "n c"], 
     )
     color = combine(terms, clamp=scene.clamp, color_control=scene.light_model.color_control)
     return color, terms
+
+
+def _shade_mesh(scene: Scene, frags: MeshFragments) -> tuple[Array, Terms]:
+    """Light the vertices (colors clamped per vertex), then interpolate per pixel
+    (GL_SMOOTH) or take the provoking vertex (GL_FLAT); primary and secondary colors
+    are interpolated separately and summed per pixel. Under two-sided lighting every
+    vertex is lit for both faces, and back-facing triangles take the back colors."""
+
+    def at_pixels(values: Array) -> Array:
+        if scene.shade_model == "flat":
+            return values[frags.vertex[2]]
+        w, v = frags.weight, frags.vertex
+        return (
+            w[0][:, None] * values[v[0]]
+            + w[1][:, None] * values[v[1]]
+            + (w[2][:, None] * values[v[2]])
+        )
+
+    def side(normal: Vec3, material: Material) -> tuple:
+        terms = lighting_terms(
+            frags.position,
+            normal,
+            material,
+            scene.lights,
+            scene.light_model,
+            specular_model=scene.specular_model,
+            channels=scene.channels,
+        )
+        colors = vertex_colors(
+            terms, clamp=scene.clamp, color_control=scene.light_model.color_control
+        )
+        return jax.tree.map(at_pixels, (colors, terms))
+
+    out = side(frags.normal, scene.material)
+    if scene.light_model.two_side:
+        material = scene.material if scene.back_material is None else scene.back_material
+        back = side(-frags.normal, material)
+        flip = frags.back[:, None]
+        out = jax.tree.map(lambda f, b: jnp.where(flip, b, f), out, back)
+    (primary, secondary), terms = out
+    return color_sum(primary, secondary, clamp=scene.clamp), terms
+
+
+def shade_samples(scene: Scene, frags: Fragments | MeshFragments) -> tuple[Array, Terms]:
+    """Colors (clamped as the scene says) and the unclamped terms of every sample."""
+    if isinstance(frags, MeshFragments):
+        return _shade_mesh(scene, frags)
+    n, material = _sided(scene, frags)
+    return _light(scene, frags.position, n, material)
 
 
 def background(scene: Scene) -> Float[Array, " c"]:

@@ -38,6 +38,7 @@ __all__ = [
     "Sphere",
     "Scene",
     "lecture_ortho",
+    "lecture_diffuse",
     "lecture_scene",
 ]
 
@@ -709,23 +710,55 @@ def cast(scene: Scene, dtype: Any) -> Scene:
     return jax.tree.map(conv, scene)
 
 
-def lecture_scene(**changes: Any) -> Scene:
+def lecture_diffuse(clicks: str = "", color_material: str = "mesa") -> tuple[float, ...]:
+    """The diffuse color the lecture's program lights with after mouse ``clicks``.
+
+    Each of ``L``, ``M``, ``R`` (left, middle, right button) adds 0.1 to the red, green
+    or blue component of ``diffuseMaterial`` (a float array: the sum is computed in
+    double and stored as float, so 0.5, 0.6, 0.70000005, 0.80000007, ...), wrapping to
+    0 past 1.0, and ``glColor4fv`` makes it the diffuse color (GL_COLOR_MATERIAL).
+    Before any click, Mesa lights with the ``glMaterialfv`` value, 0.5
+    (``color_material="mesa"``); the specification says that enabling
+    GL_COLOR_MATERIAL makes the diffuse follow the current color, white
+    (``color_material="spec"``).
+    """
+    check_choice("lecture_diffuse", "color_material", color_material, ("mesa", "spec"))
+    d = [np.float32(0.5), np.float32(0.5), np.float32(0.5), np.float32(1.0)]
+    for k, click in enumerate(clicks):
+        if click not in "LMR":
+            raise ValueError(
+                f"lecture_diffuse: clicks[{k}] must be L, M or R (mouse buttons), got {click!r}"
+            )
+        i = "LMR".index(click)
+        d[i] = np.float32(float(d[i]) + 0.1)
+        if d[i] > 1.0:
+            d[i] = np.float32(0.0)
+    if not clicks and color_material == "spec":
+        return (1.0, 1.0, 1.0, 1.0)
+    return tuple(float(v) for v in d)
+
+
+def lecture_scene(clicks: str = "", color_material: str = "mesa", **changes: Any) -> Scene:
     """The lecture's sample program: ``glutSolidSphere(1.0, 20, 16)`` lit by light 0 at
     (1, 1, 1, 0), diffuse 0.5, specular 1, shininess 25, ``glOrtho(-1.5, 1.5, -1.5,
     1.5, -10, 10)`` in a 500x500 window, smooth shading, black background.
 
-    The diffuse 0.5 is what Mesa draws for the program's first frame (the
-    program enables GL_COLOR_MATERIAL, under which the specification would make
-    the diffuse color follow the current color, white). ``changes`` override
-    :class:`Scene` arguments, e.g. ``geometry=Sphere()`` for the analytic sphere.
+    ``clicks`` replays mouse clicks and ``color_material`` picks how the first frame's
+    diffuse is read (:func:`lecture_diffuse`). ``changes`` override :class:`Scene`
+    arguments, e.g. ``geometry=Sphere()`` for the exact sphere.
     """
+    from ._mesh import GlutSphere  # noqa: PLC0415
+
     kw: dict[str, Any] = dict(
         viewport=Viewport(500, 500),
         lights=(Light(position=(1.0, 1.0, 1.0, 0.0)),),
         material=Material(
-            diffuse=(0.5, 0.5, 0.5, 1.0), specular=(1.0, 1.0, 1.0, 1.0), shininess=25.0
+            diffuse=lecture_diffuse(clicks, color_material),
+            specular=(1.0, 1.0, 1.0, 1.0),
+            shininess=25.0,
         ),
         shade_model="smooth",
+        geometry=GlutSphere(1.0, 20, 16),
     )
     kw.update(changes)
     return Scene(**kw)

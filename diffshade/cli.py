@@ -42,7 +42,7 @@ def _demo(args: argparse.Namespace) -> None:
 
     import diffshade as ds  # noqa: PLC0415
 
-    scene = ds.lecture_scene(geometry=ds.Sphere())
+    scene = ds.lecture_scene()
     outdir = Path(args.out)
     outdir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -57,7 +57,7 @@ def _demo(args: argparse.Namespace) -> None:
     h, w, _ = image.shape
     print("diffshade demo: the lecture's lit sphere")
     print("  light 0 at (1, 1, 1, 0); diffuse 0.5, specular 1, shininess 25; glOrtho(-1.5, 1.5,")
-    print(f"  -1.5, 1.5, -10, 10) in {w}x{h}; {scene.geometry.type} geometry")
+    print(f"  -1.5, 1.5, -10, 10) in {w}x{h}; glutSolidSphere(1.0, 20, 16), smooth shading")
     print(
         f"  rendered in {1e3 * (t2 - t1):.2f} ms (first call with compilation "
         f"{t1 - t0:.2f} s); {covered} pixels covered"

@@ -473,6 +473,8 @@ def _setup_scene(ctx: _Context, scene: dict, float_output: bool) -> tuple[int, i
 
     GL.glViewport(0, 0, width, height)
     cc = _color(scene["clear_color"], "clear_color") if "clear_color" in scene else [0.0] * 4
+    if np.size(scene.get("clear_color", 0.0)) == 1:
+        cc[3] = 0.0  # a mono clear color keeps GL's default clear alpha, 0
     GL.glClearColor(*cc)
 
     # projection
