@@ -72,7 +72,7 @@ def glut_sphere_mesh(radius: float, slices: int, stacks: int) -> MeshData:
     stack is one triangle strip pairing (lower ring j, upper ring j) for j = 0..slices-1
     and closing on j = 0 (a cap pairs its ring with the pole); GL splits strip
     triangle k into (s[k], s[k+1], s[k+2]) for even k and (s[k+1], s[k], s[k+2]) for odd
-    k. For (20, 16): 306 vertices, 640 triangles, 40 of them degenerate.
+    k. For (20, 16): 302 vertices, 640 triangles, 40 of them degenerate.
     """
     f32 = np.float32
     sin1, cos1 = _circle_table(-slices, half=False)
@@ -199,7 +199,10 @@ def _load_mesh(path: str, mtime: float) -> MeshData:
     import trimesh  # noqa: PLC0415
 
     try:
-        m = trimesh.load(path, force="mesh", process=False)
+        # Not force="mesh": that path drops the normals a file carries.
+        m = trimesh.load(path, process=False)
+        if isinstance(m, trimesh.Scene):  # GLB and friends: the scene's meshes, placed
+            m = m.to_geometry() if len(m.geometry) else None
     except Exception as e:  # trimesh raises many kinds of errors for bad files
         raise ValueError(f"Mesh.path: cannot load {path}: {e}") from None
     if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0:

@@ -5,7 +5,8 @@ directional and one attenuated positional light, against a straightforward NumPy
 implementation of the same equation (experiments/numpy_reference.py); the value
 and gradient of an L2 image loss with respect to the material, against the
 forward time; both against a plain copy of the image's bytes. Medians of
-repeated runs after warm-up, compile time apart. Each configuration of XLA flags
+repeated runs after warm-up (the best of ``--rounds`` alternating runs), compile time
+apart. Each configuration of XLA flags
 runs in its own process (XLA reads them once, at start-up): diffshade's
 ``CPU_FLAGS`` and XLA's defaults.
 
@@ -136,6 +137,8 @@ def measure(size: int, repeat: int) -> dict:
     ya = np.empty_like(xa)
     out["numpy_copy_s"] = median_time(lambda: np.copyto(ya, xa), repeat)
 
+    out.update(measure_mesh(repeat))
+
     for name, dtype in (("numpy64", np.float64), ("numpy32", np.float32)):
         ortho, material, lights, ga = numpy_args(scene, dtype)
 
@@ -145,6 +148,54 @@ def measure(size: int, repeat: int) -> dict:
         out[f"{name}_s"] = median_time(ref, max(3, repeat // 5))
         err = float(np.abs(np.asarray(image, np.float64) - ref()).max())
         out[f"{name}_max_abs_difference"] = err
+    return out
+
+
+def measure_mesh(repeat: int) -> dict:
+    """The lecture's frame (glutSolidSphere(1, 20, 16), smooth, 500x500): diffshade's
+    shading stage on fragments computed once, against Mesa llvmpipe drawing the same
+    frame in a loop (glClear + draw + glFinish per frame)."""
+    import jax  # noqa: PLC0415
+
+    import diffshade as ds  # noqa: PLC0415
+
+    scene = ds.lecture_scene()
+    out: dict = {}
+    t = time.perf_counter()
+    frags = jax.block_until_ready(ds.fragments(scene))
+    out["mesh_fragments_first_s"] = time.perf_counter() - t
+    out["mesh_fragments_s"] = median_time(
+        lambda: jax.block_until_ready(ds.fragments(scene)), max(3, repeat // 5)
+    )
+    covered = frags.compact()
+    t = time.perf_counter()
+    jax.block_until_ready(ds.shade(scene, covered))
+    out["compile_mesh_shade_s"] = time.perf_counter() - t
+    out["mesh_shade_s"] = median_time(
+        lambda: jax.block_until_ready(ds.shade(scene, covered)), repeat
+    )
+    out["mesh_shade_full_frame_s"] = median_time(
+        lambda: jax.block_until_ready(ds.shade(scene, frags)), repeat
+    )
+    try:
+        sys.path.insert(0, str(HERE.parent))
+        from tests.gl import reference  # noqa: PLC0415
+
+        ok, why = reference.gl_available()
+        if ok:
+            mesh = scene.geometry.mesh()
+            out["mesa_frame_s"] = reference.time_frames(
+                ds.scene_to_dict(scene),
+                mesh.vertices,
+                mesh.normals,
+                mesh.triangles,
+                max(50, 3 * repeat),
+            )
+            out["mesa_renderer"] = reference._context().renderer
+        else:
+            out["mesa_unavailable"] = why
+    except ImportError as e:
+        out["mesa_unavailable"] = str(e)
     return out
 
 
@@ -194,12 +245,30 @@ def report(results: dict, size: int) -> None:
             f"{ms['numpy_copy_s']:.3f} ms)"
         )
         print(f"  max |diffshade - NumPy float64|   {r['numpy64_max_abs_difference']:.2e}")
+        print("  lecture frame, glutSolidSphere(1, 20, 16), smooth, 500x500:")
+        print(
+            f"    diffshade shading, fragments cached   {ms['mesh_shade_s']:8.3f} ms   (full-frame "
+            f"fragments {ms['mesh_shade_full_frame_s']:.3f} ms; compile "
+            f"{r['compile_mesh_shade_s']:.2f} s)"
+        )
+        print(
+            f"    one-off fragments (rasterization)     {ms['mesh_fragments_s']:8.1f} ms   (first "
+            f"call with compilation {r['mesh_fragments_first_s']:.2f} s)"
+        )
+        if "mesa_frame_s" in r:
+            print(
+                f"    Mesa llvmpipe per frame               {ms['mesa_frame_s']:8.3f} ms   "
+                f"-> diffshade/Mesa = {r['mesh_shade_s'] / r['mesa_frame_s']:.2f}"
+            )
+        else:
+            print(f"    Mesa: not measured ({r['mesa_unavailable']})")
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--size", type=int, default=512)
     p.add_argument("--repeat", type=int, default=30)
+    p.add_argument("--rounds", type=int, default=2, help="runs of each configuration")
     p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -209,10 +278,17 @@ def main() -> None:
     sys.path.insert(0, str(HERE.parent))
     from diffshade._xla import CPU_FLAGS  # noqa: PLC0415
 
-    results = {
-        "diffshade CPU_FLAGS": run_child(" ".join(CPU_FLAGS), args.size, args.repeat),
-        "XLA default flags": run_child("", args.size, args.repeat),
-    }
+    # Alternate the configurations (A B A B) and keep each timing's best median, so that
+    # a burst of load from elsewhere on the machine does not decide the comparison.
+    configs = {"diffshade CPU_FLAGS": " ".join(CPU_FLAGS), "XLA default flags": ""}
+    results: dict = {}
+    for _ in range(args.rounds):
+        for label, flags in configs.items():
+            r = run_child(flags, args.size, args.repeat)
+            best = results.setdefault(label, r)
+            for k, v in r.items():
+                if k.endswith("_s") and isinstance(v, float):
+                    best[k] = min(best[k], v)
     report(results, args.size)
     if args.out:
         meta = {

@@ -40,11 +40,6 @@ alpha=False, workdir=None)``
 ``capture_glut_sphere(radius, slices, stacks, workdir) -> dict``
     Build and run ``glut_feedback.c``; the parsed capture (see
     :func:`load_glut_capture`).
-``glut_sphere(radius, slices, stacks) -> (vertices, normals, strips)`` and
-``glut_sphere_mesh(radius, slices, stacks) -> (vertices, normals, triangles)``
-    A numpy re-implementation of ``glutSolidSphere``'s geometry (freeglut
-    3.4), bit-identical to the captured arrays; :func:`strips_to_triangles`
-    applies GL's triangle-strip rule.
 ``read_ppm(path) -> ndarray``
     A binary PPM (P6, maxval 255) as ``(H, W, 3)`` ``uint8``, rows as stored.
 
@@ -699,85 +694,6 @@ def time_frames(
         _unbind_arrays()
 
 
-# ------------------------------------------------------------------- glutSolidSphere
-
-
-def _circle_table(n: int, half: bool) -> tuple[np.ndarray, np.ndarray]:
-    """freeglut's sine/cosine table: angle = (1 or 2) * pi / n in float32, then
-    sin/cos(angle * i) in double, stored as float32; entry 0 is exact, and the
-    closing entry (index |n|) is exact too."""
-    f32 = np.float32
-    size = abs(n)
-    angle = f32(f32(1 if half else 2) * f32(math.pi)) / f32(n if n != 0 else 1)
-    i = np.arange(1, size, dtype=np.float32)
-    a = (angle * i).astype(np.float64)
-    s = np.concatenate([[0.0], np.sin(a), [0.0]]).astype(f32)
-    c = np.concatenate([[1.0], np.cos(a), [-1.0 if half else 1.0]]).astype(f32)
-    return s, c
-
-
-def glut_sphere(radius: float, slices: int, stacks: int):
-    """``glutSolidSphere``'s vertex and normal arrays (float32, ``(V, 3)``) and its
-    draw calls, as freeglut 3.4 makes them: vertex 0 is the north pole (0, 0, r);
-    then rings i = 1..stacks-1 at polar angle pi*i/stacks, each with ``slices``
-    vertices at azimuth -2*pi*j/slices (clockwise seen from +z, from +x); then the
-    south pole. Normals are the unit-sphere points, vertices normals * r (float32
-    products). Returns ``(vertices, normals, strips)`` where ``strips`` is a list of
-    ``stacks`` index arrays, each one ``GL_TRIANGLE_STRIP`` of 2*(slices+1)
-    indices pairing (lower row j, upper row j) for j = 0..slices-1 and closing on
-    j = 0; the caps pair each ring vertex with the pole (north: ring first, pole
-    second; south: pole first)."""
-    if slices < 1 or stacks < 2:
-        raise ValueError("glut_sphere needs slices >= 1 and stacks >= 2")
-    f32 = np.float32
-    s1, c1 = _circle_table(-slices, False)
-    s2, c2 = _circle_table(stacks, True)
-    i = np.arange(1, stacks)
-    j = np.arange(slices)
-    nx = c1[j][None, :] * s2[i][:, None]
-    ny = s1[j][None, :] * s2[i][:, None]
-    nz = np.broadcast_to(c2[i][:, None], nx.shape)
-    ring = np.stack([nx, ny, nz], axis=-1).reshape(-1, 3).astype(f32)
-    normals = np.vstack([np.array([[0, 0, 1]], f32), ring, np.array([[0, 0, -1]], f32)])
-    vertices = (normals * f32(radius)).astype(f32)
-    nv = len(normals)
-
-    def row(k: int) -> np.ndarray:  # row 0 = north pole, row stacks = south pole
-        if k == 0:
-            return np.zeros(slices, np.int64)
-        if k == stacks:
-            return np.full(slices, nv - 1, np.int64)
-        return 1 + (k - 1) * slices + np.arange(slices)
-
-    strips = []
-    for k in range(stacks):
-        upper, lower = row(k), row(k + 1)
-        pairs = np.stack([lower, upper], axis=1)
-        strips.append(np.concatenate([pairs.ravel(), pairs[0]]))
-    return vertices, normals, strips
-
-
-def strips_to_triangles(strips) -> np.ndarray:
-    """GL's triangle-strip rule: for strip s, triangle k is (s[k], s[k+1], s[k+2])
-    for even k and (s[k+1], s[k], s[k+2]) for odd k; the last vertex, s[k+2], is
-    the provoking vertex either way (GL_LAST_VERTEX_CONVENTION). Degenerate
-    triangles are kept (GL draws nothing for them)."""
-    out = []
-    for s in strips:
-        s = np.asarray(s)
-        for k in range(len(s) - 2):
-            a, b, c = s[k], s[k + 1], s[k + 2]
-            out.append((a, b, c) if k % 2 == 0 else (b, a, c))
-    return np.asarray(out, dtype=np.int64).reshape(-1, 3)
-
-
-def glut_sphere_mesh(radius: float, slices: int, stacks: int):
-    """``(vertices, normals, triangles)`` of glutSolidSphere in GL's draw order,
-    e.g. 640 triangles (40 degenerate) for (20, 16)."""
-    v, n, strips = glut_sphere(radius, slices, stacks)
-    return v, n, strips_to_triangles(strips)
-
-
 # --------------------------------------------------------------------- GLUT programs
 
 
@@ -975,13 +891,10 @@ __all__ = [
     "capture_glut_sphere",
     "gl_available",
     "glut_available",
-    "glut_sphere",
-    "glut_sphere_mesh",
     "load_glut_capture",
     "read_ppm",
     "render_gl",
     "render_glut_sphere_gl",
     "run_lecture",
-    "strips_to_triangles",
     "time_frames",
 ]

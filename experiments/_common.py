@@ -1,0 +1,147 @@
+"""Small helpers shared by the experiment scripts: what machine and versions a
+result came from, timing with warm-up, and CSV/JSON output.
+
+Nothing here imports JAX at import time, so a script can still call
+``ds.set_cpu_flags()`` before the first JAX computation.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def hardware() -> dict[str, Any]:
+    """CPU model, logical core count, machine and OS."""
+    model = platform.processor() or "unknown"
+    flags: list[str] = []
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and model in ("unknown", "", platform.machine()):
+                model = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = value.split()
+    except OSError:
+        pass
+    simd = [f for f in ("avx", "avx2", "fma", "avx512f") if f in flags]
+    return {
+        "cpu_model": model,
+        "cpu_count": os.cpu_count(),
+        "simd": simd,
+        "machine": platform.machine(),
+        "system": platform.platform(),
+    }
+
+
+def _git_commit() -> str | None:
+    try:
+        r = subprocess.run(
+            ["git", "-C", str(REPO), "describe", "--always", "--dirty"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return r.stdout.strip() or None
+
+
+def versions(**extra: Any) -> dict[str, Any]:
+    """Python, NumPy, JAX, jaxlib and diffshade versions, the git commit and XLA_FLAGS;
+    ``extra`` (e.g. GL_RENDERER) is added as given."""
+    import jax  # noqa: PLC0415
+    import jaxlib  # noqa: PLC0415
+    import numpy as np  # noqa: PLC0415
+
+    import diffshade as ds  # noqa: PLC0415
+
+    return {
+        "python": sys.version.split()[0],
+        "numpy": np.__version__,
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "jax_backend": jax.default_backend(),
+        "diffshade": ds.__version__,
+        "git": _git_commit(),
+        "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
+        **extra,
+    }
+
+
+def timed(f: Callable[[], Any], *, min_repeat: int = 5, max_repeat: int = 50,
+          budget_s: float = 0.5) -> dict[str, Any]:
+    """Time ``f`` (which must block until its result is ready).
+
+    The first call (compile plus run, for a jitted function) is timed on its own and is
+    also the warm-up; then ``f`` runs at least ``min_repeat`` times and until
+    ``budget_s`` seconds have passed or ``max_repeat`` runs are done. Returns
+    ``first_s``, ``median_s``, ``min_s`` and ``repeats``.
+    """
+    t = time.perf_counter()
+    f()
+    first = time.perf_counter() - t
+    times: list[float] = []
+    start = time.perf_counter()
+    while len(times) < min_repeat or (
+        len(times) < max_repeat and time.perf_counter() - start < budget_s
+    ):
+        t = time.perf_counter()
+        f()
+        times.append(time.perf_counter() - t)
+    return {
+        "first_s": first,
+        "median_s": statistics.median(times),
+        "min_s": min(times),
+        "repeats": len(times),
+    }
+
+
+def _clean(x: Any) -> Any:
+    """JSON-safe: NumPy scalars to Python, non-finite floats to None."""
+    if isinstance(x, dict):
+        return {str(k): _clean(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_clean(v) for v in x]
+    if hasattr(x, "item") and callable(x.item) and getattr(x, "ndim", 1) == 0:
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(_clean(data), indent=2) + "\n")
+
+
+def write_csv(path: Path, rows: Sequence[dict[str, Any]], columns: Sequence[str]) -> None:
+    """Rows of dicts as CSV with the given column order (floats to 6 significant digits)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+    def fmt(v: Any) -> Any:
+        v = _clean(v)
+        return f"{v:.6g}" if isinstance(v, float) else v
+
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(columns), lineterminator="\n")
+        w.writeheader()
+        for row in rows:
+            w.writerow({c: fmt(row.get(c)) for c in columns})
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
