@@ -56,6 +56,10 @@ class Terms(NamedTuple):
     emission_ambient: Array
     diffuse: tuple[Array, ...]
     specular: tuple[Array, ...]
+    # The parts of emission_ambient, for fitting (None in images from ``render``):
+    emission: Array | None = None
+    global_ambient: Array | None = None
+    ambient: tuple[Array, ...] | None = None
 
 
 def channel(c: Array, channels: str) -> Array:
@@ -146,20 +150,22 @@ def lighting_terms(
     else:
         zero = jnp.zeros((), P.x.dtype)
         V = Vec3(zero, zero, jnp.ones((), P.x.dtype))
-    base = channel(material.emission, channels) + channel(material.ambient, channels) * channel(
-        light_model.ambient, channels
-    )
     shape = jnp.broadcast_shapes(P.x.shape, n.x.shape)
-    base = jnp.broadcast_to(base, (*shape, base.shape[-1]))
-    diffuse, specular = [], []
+    c = 3 if channels == "rgb" else 1
+    emission = jnp.broadcast_to(channel(material.emission, channels), (*shape, c))
+    global_ambient = channel(material.ambient, channels) * channel(light_model.ambient, channels)
+    global_ambient = jnp.broadcast_to(global_ambient, (*shape, c))
+    base = emission + global_ambient
+    ambient, diffuse, specular = [], [], []
     for light in lights:
         a, d, s = light_terms(
             P, n, material, light, V, specular_model=specular_model, channels=channels
         )
         base = base + a
+        ambient.append(a)
         diffuse.append(d)
         specular.append(s)
-    return Terms(base, tuple(diffuse), tuple(specular))
+    return Terms(base, tuple(diffuse), tuple(specular), emission, global_ambient, tuple(ambient))
 
 
 def vertex_colors(

@@ -137,7 +137,7 @@ def shade(scene: Scene, frags: Fragments, *, terms: bool = False) -> Any:
         as_image(t.emission_ambient),
         tuple(as_image(v) for v in t.diffuse),
         tuple(as_image(v) for v in t.specular),
-    )
+    )  # the finer parts of emission_ambient are left out of images
 
 
 @eqx.filter_jit

@@ -1,10 +1,9 @@
 """XLA flags that make diffshade's kernels fast on CPU.
 
-Measured on the project's 2-core AVX-512 machines (``experiments/bench_forward.py``
-prints the comparison): XLA's YNNPACK reduction fusions made the reverse-mode
-gradient of an image loss 3.6x slower than XLA's own loops, and 512-bit vectors
-speed up the elementwise lighting. The flags change code generation only, not
-results beyond rounding. XLA reads them once, when its CPU backend starts, so
+Measured on the project's 2-core machines (AMD EPYC, AVX2;
+``experiments/bench_forward.py`` prints the comparison): XLA's YNNPACK reduction
+fusions made the reverse-mode gradient of an image loss 2.8x slower than XLA's own
+reduction loops. The flag changes code generation only, not results beyond rounding. XLA reads them once, when its CPU backend starts, so
 they must be set before the first JAX computation of the process.
 """
 
@@ -13,10 +12,7 @@ from __future__ import annotations
 import os
 import warnings
 
-CPU_FLAGS = (
-    "--xla_cpu_experimental_ynn_fusion_type=-reduce",
-    "--xla_cpu_prefer_vector_width=512",
-)
+CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=-reduce",)
 
 
 def set_cpu_flags() -> bool:

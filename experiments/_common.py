@@ -81,18 +81,11 @@ def versions(**extra: Any) -> dict[str, Any]:
     }
 
 
-def timed(f: Callable[[], Any], *, min_repeat: int = 5, max_repeat: int = 50,
-          budget_s: float = 0.5) -> dict[str, Any]:
-    """Time ``f`` (which must block until its result is ready).
-
-    The first call (compile plus run, for a jitted function) is timed on its own and is
-    also the warm-up; then ``f`` runs at least ``min_repeat`` times and until
-    ``budget_s`` seconds have passed or ``max_repeat`` runs are done. Returns
-    ``first_s``, ``median_s``, ``min_s`` and ``repeats``.
-    """
-    t = time.perf_counter()
-    f()
-    first = time.perf_counter() - t
+def samples(
+    f: Callable[[], Any], *, min_repeat: int = 5, max_repeat: int = 50, budget_s: float = 0.5
+) -> list[float]:
+    """Seconds per call of ``f`` (which must block until its result is ready): at least
+    ``min_repeat`` calls, then more until ``budget_s`` has passed or ``max_repeat``."""
     times: list[float] = []
     start = time.perf_counter()
     while len(times) < min_repeat or (
@@ -101,6 +94,17 @@ def timed(f: Callable[[], Any], *, min_repeat: int = 5, max_repeat: int = 50,
         t = time.perf_counter()
         f()
         times.append(time.perf_counter() - t)
+    return times
+
+
+def timed(f: Callable[[], Any], **kwargs: Any) -> dict[str, Any]:
+    """Time ``f``: the first call (compile plus run, for a jitted function) on its own,
+    which is also the warm-up, then :func:`samples` (same keyword arguments). Returns
+    ``first_s``, ``median_s``, ``min_s`` and ``repeats``."""
+    t = time.perf_counter()
+    f()
+    first = time.perf_counter() - t
+    times = samples(f, **kwargs)
     return {
         "first_s": first,
         "median_s": statistics.median(times),

@@ -8,14 +8,14 @@ add 0.1 to the red, green, blue diffuse, wrapping to 0 past 1.0). For every fram
 it draws, how far is ``ds.render(ds.lecture_scene(clicks_so_far))`` from the
 frame Mesa put in the framebuffer, in 8-bit levels and in covered pixels?
 
-Answer (measured with the default clicks ``LLLLLMMR``, nine frames, on Mesa 22.3.6
-llvmpipe (LLVM 15.0.6, 256 bits), GL 4.5, 2-core AMD EPYC; run of 2025 in
-``results/lecture_example/``): every frame has the same coverage (0 pixels differ)
-and no value differs by more than 1 level; between 2 and 4 of the 250,000 pixels
-differ by exactly 1 level in some channel (3, 4, 2, 3, 3, 4, 4, 2, 4 for frames
-0..8), 0 by more. The fifth L click takes red from 0.90000010 to 1.0000001 (float
-sums), which is past 1.0, so it wraps to 0: frame 5 is a green-blue sphere with no
-red diffuse, and diffshade matches it too.
+Answer (measured with the default clicks ``LLLLLMMR``, nine frames; Mesa 22.3.6
+llvmpipe (LLVM 15.0.6, 256 bits), GL 4.5 compatibility profile; JAX 0.10.2 on the
+2-core AMD EPYC; results in ``results/lecture_example/``): in every frame the
+coverage is identical (0 of 250,000 pixels differ, 85,784 covered) and no channel
+differs by more than 1 level. 1, 3, 1, 2, 3, 4, 6, 4 and 5 pixels (frames 0 to 8)
+differ by exactly 1 level in some channel, none by more. The fifth L click takes
+red from 0.9000001 to 1.0000001 (float32 sums), which is past 1.0, so it wraps to
+0: frame 5 is a cyan sphere with no red diffuse, and diffshade matches it too.
 
 GL_COLOR_MATERIAL and the first frame: ``init`` sets ``glMaterial`` diffuse 0.5 and
 then enables GL_COLOR_MATERIAL with the current color still at its default, white.
@@ -23,9 +23,10 @@ The specification says enabling it makes the diffuse follow the current color at
 once, so the first frame would be lit with diffuse white; Mesa keeps 0.5 until the
 first ``glColor`` call (a click). ``--color-material mesa`` (the default) makes
 diffshade read frame 0 as Mesa does; ``--color-material spec`` as the
-specification says. The other reading is always measured for frame 0 too: with
-``spec`` frame 0 differs from Mesa by up to 64 levels in 112,000 pixels (see
-``frame0_other_reading`` in the JSON). Later frames do not depend on the choice.
+specification says. The other reading is always measured for frame 0 too (key
+``frame0_other_reading`` in the JSON, last row of the sheet): read as ``spec``,
+frame 0 differs from Mesa by up to 121 levels, in 70,688 of the 85,784 covered
+pixels (68,977 by more than 1 level). Later frames do not depend on the choice.
 
 Run:  ``python experiments/lecture_example.py [--clicks LLLLLMMR]
 [--color-material mesa|spec] [--out DIR] [--seed N] [--quick] [--plot-only]``
@@ -52,6 +53,7 @@ if str(REPO) not in sys.path:
 
 from tests.gl import reference  # noqa: E402  (before anything imports OpenGL)
 
+# isort: split
 import _common  # noqa: E402
 
 DEFAULT_CLICKS = "LLLLLMMR"
@@ -169,8 +171,7 @@ def run(out: Path, clicks: str, color_material: str, seed: int, quick: bool) -> 
         "definitions": {
             "coverage_diff_px": "pixels covered by one renderer and not the other "
             "(OpenGL: non-black; diffshade: fragments.covered)",
-            "max_level_diff": "largest |diffshade - OpenGL| over pixels and channels, "
-            "8-bit levels",
+            "max_level_diff": "largest |diffshade - OpenGL| over pixels and channels, 8-bit levels",
             "px_diff_1": "pixels whose largest channel difference is exactly 1 level",
             "px_diff_gt1": "pixels whose largest channel difference is more than 1 level",
         },
@@ -241,8 +242,10 @@ def plot(out: Path) -> Path:
     for k, ((gl, ours), row) in enumerate(zip(images, rows, strict=True)):
         level = np.abs(ours.astype(np.int16) - gl.astype(np.int16))
         diff = np.clip(level * amp, 0, 255).astype(np.uint8)
-        d = row["diffuse"] if row.get("other") else (
-            row["diffuse_r"], row["diffuse_g"], row["diffuse_b"]
+        d = (
+            row["diffuse"]
+            if row.get("other")
+            else (row["diffuse_r"], row["diffuse_g"], row["diffuse_b"])
         )
         label = f"frame {row['frame']}\nclicks: {row['clicks'] or 'none'}\n"
         if row.get("other"):
@@ -268,9 +271,7 @@ def plot(out: Path) -> Path:
             ax.set_yticks([])
         # The silhouette for orientation; single differing pixels vanish when the panel
         # is scaled down, so ring them.
-        axes[k, 2].contour(
-            gl[y0:y1, x0:x1].any(-1), levels=[0.5], colors="#4070c0", linewidths=0.6
-        )
+        axes[k, 2].contour(gl[y0:y1, x0:x1].any(-1), levels=[0.5], colors="#4070c0", linewidths=0.6)
         py, px = np.nonzero(level.max(-1) > 0)
         if 0 < len(py) <= 500:
             axes[k, 2].scatter(
@@ -300,7 +301,7 @@ def summary(result: dict) -> str:
         )
     o = result["frame0_other_reading"]
     lines.append(
-        f"frame 0 read as '{o['color_material']}' instead: max {o['max_level_diff']} levels, "
+        f"frame 0 read as '{o['color_material']}' instead: max {o['max_level_diff']} level(s), "
         f"{o['px_diff_1']} px at 1, {o['px_diff_gt1']} px > 1, "
         f"{o['coverage_diff_px']} coverage"
     )
@@ -310,15 +311,19 @@ def summary(result: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--clicks", default=None, help=f"L/M/R clicks (default {DEFAULT_CLICKS})")
-    p.add_argument("--color-material", choices=("mesa", "spec"), default="mesa",
-                   help="how diffshade reads frame 0 (default: as Mesa does)")
+    p.add_argument(
+        "--color-material",
+        choices=("mesa", "spec"),
+        default="mesa",
+        help="how diffshade reads frame 0 (default: as Mesa does)",
+    )
     p.add_argument("--out", type=Path, default=HERE / "results" / NAME)
     p.add_argument("--seed", type=int, default=0, help="unused (nothing is random)")
     p.add_argument("--quick", action="store_true", help=f"clicks {QUICK_CLICKS} only")
     p.add_argument("--plot-only", action="store_true", help="redraw the PNG from saved data")
     args = p.parse_args(argv)
-    clicks = args.clicks if args.clicks is not None else (
-        QUICK_CLICKS if args.quick else DEFAULT_CLICKS
+    clicks = (
+        args.clicks if args.clicks is not None else (QUICK_CLICKS if args.quick else DEFAULT_CLICKS)
     )
     clicks = clicks.upper()
     if not set(clicks) <= set("LMR"):

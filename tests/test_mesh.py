@@ -36,8 +36,9 @@ def test_trimesh_spheres_have_radial_normals():
         m = g.mesh()
         if nv:
             assert len(m.vertices) == nv
-        np.testing.assert_allclose(m.normals, m.vertices / np.linalg.norm(m.vertices, axis=1,
-                                                                          keepdims=True))
+        np.testing.assert_allclose(
+            m.normals, m.vertices / np.linalg.norm(m.vertices, axis=1, keepdims=True)
+        )
         assert m.triangles.dtype == np.int32 and m.triangles.max() < len(m.vertices)
 
 
@@ -49,8 +50,9 @@ def test_mesh_files(tmp_path, ext):
     m = ds.Mesh(str(path)).mesh()
     assert len(m.triangles) == len(src.faces)
     np.testing.assert_allclose(np.linalg.norm(m.normals, axis=1), 1.0, atol=1e-6)
-    img = ds.render(ds.Scene(viewport=ds.Viewport(40, 40), geometry=ds.Mesh(str(path)),
-                             lights=[ds.Light()]))
+    img = ds.render(
+        ds.Scene(viewport=ds.Viewport(40, 40), geometry=ds.Mesh(str(path)), lights=[ds.Light()])
+    )
     assert float(jnp.max(img)) > 0.3
 
 
@@ -58,8 +60,7 @@ def test_mesh_file_normals_are_used(tmp_path):
     """An OBJ with its own normals keeps them (flat normals that differ from computed ones)."""
     path = tmp_path / "quad.obj"
     path.write_text(
-        "v -1 -1 0\nv 1 -1 0\nv 1 1 0\nv -1 1 0\nvn 0.6 0 0.8\n"
-        "f 1//1 2//1 3//1\nf 1//1 3//1 4//1\n"
+        "v -1 -1 0\nv 1 -1 0\nv 1 1 0\nv -1 1 0\nvn 0.6 0 0.8\nf 1//1 2//1 3//1\nf 1//1 3//1 4//1\n"
     )
     m = ds.Mesh(str(path)).mesh()
     np.testing.assert_allclose(m.normals, np.tile([0.6, 0, 0.8], (len(m.normals), 1)), atol=1e-7)
@@ -109,8 +110,16 @@ def raster(window, triangles, w=8, h=8):
 def test_shared_edges_have_no_gaps_and_no_double_coverage():
     """Triangles fanned around a vertex at a pixel center, edges through pixel centers."""
     c = [4.5, 4.5]
-    ring = [[0.5, 0.5], [4.5, 0.5], [7.5, 0.5], [7.5, 4.5], [7.5, 7.5], [4.5, 7.5], [0.5, 7.5],
-            [0.5, 4.5]]
+    ring = [
+        [0.5, 0.5],
+        [4.5, 0.5],
+        [7.5, 0.5],
+        [7.5, 4.5],
+        [7.5, 7.5],
+        [4.5, 7.5],
+        [0.5, 7.5],
+        [0.5, 4.5],
+    ]
     verts = [c, *ring]
     tris = [[0, 1 + k, 1 + (k + 1) % 8] for k in range(8)]
     counts = np.zeros((8, 8), int)
@@ -168,13 +177,22 @@ def test_weights_are_barycentric():
 
 
 def lit_scene(shade_model, geometry=None, **kw):
-    return ds.Scene(viewport=ds.Viewport(48, 48), shade_model=shade_model,
-                    geometry=geometry or ds.GlutSphere(1.0, 12, 8),
-                    lights=[ds.Light(position=(0.3, 0.4, 1.0, 0.0)),
-                            ds.Light(position=(1.5, 1.0, 2.0, 1.0), diffuse=(0.5, 0.3, 0.2),
-                                     specular=(1, 1, 1), linear_attenuation=0.2)],
-                    material=ds.Material(diffuse=(0.6, 0.4, 0.3), specular=(0.8, 0.8, 0.8),
-                                         shininess=10.0), **kw)
+    return ds.Scene(
+        viewport=ds.Viewport(48, 48),
+        shade_model=shade_model,
+        geometry=geometry or ds.GlutSphere(1.0, 12, 8),
+        lights=[
+            ds.Light(position=(0.3, 0.4, 1.0, 0.0)),
+            ds.Light(
+                position=(1.5, 1.0, 2.0, 1.0),
+                diffuse=(0.5, 0.3, 0.2),
+                specular=(1, 1, 1),
+                linear_attenuation=0.2,
+            ),
+        ],
+        material=ds.Material(diffuse=(0.6, 0.4, 0.3), specular=(0.8, 0.8, 0.8), shininess=10.0),
+        **kw,
+    )
 
 
 def test_flat_takes_the_last_vertex():
@@ -236,9 +254,14 @@ def test_mesh_gradients(shade_model):
     for _ in range(2):
         x = x0 * jnp.asarray(rng.uniform(0.8, 1.2, x0.shape))
         check_grads(f, (x,), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5, eps=1e-6)
-    jf = jax.jacfwd(lambda x: ds.shade(eqx.tree_at(
-        lambda t: (t.material, t.lights, t.light_model), s, eqx.combine(unravel(x), static)),
-        fr).reshape(-1))(x0)
+    jf = jax.jacfwd(
+        lambda x: ds.shade(
+            eqx.tree_at(
+                lambda t: (t.material, t.lights, t.light_model), s, eqx.combine(unravel(x), static)
+            ),
+            fr,
+        ).reshape(-1)
+    )(x0)
     assert np.all(np.isfinite(np.asarray(jf)))
 
 
@@ -246,8 +269,9 @@ def test_two_sided_mesh_uses_back_colors_on_back_faces():
     proj = ds.Ortho(-1.5, 1.5, -1.5, 1.5, -0.4, 10.0)  # clip the front cap: see inside
     back_m = ds.Material(ambient=(0, 0, 0, 1), diffuse=(0, 1, 0), specular=(0, 0, 0))
     one = lit_scene("smooth", projection=proj)
-    two = lit_scene("smooth", projection=proj, back_material=back_m,
-                    light_model=ds.LightModel(two_side=True))
+    two = lit_scene(
+        "smooth", projection=proj, back_material=back_m, light_model=ds.LightModel(two_side=True)
+    )
     fr = ds.fragments(two)
     back = np.asarray(fr.back) & np.asarray(fr.covered)
     assert back.sum() > 50

@@ -1,0 +1,742 @@
+"""Inverse shading: recover material and light parameters from images with optimistix.
+
+``fit(views, free, solver)`` solves for the free parameters shared by all views (each a
+scene with its target image, e.g. one material under lights at several distances),
+then reports each parameter's value and standard error, the solver's status, and which
+parameters the images cannot determine.
+
+How a fit runs:
+
+1. The geometry stage runs once per view; residuals are over the covered pixels only,
+   per channel, optionally weighted. While the clamp is on, a pixel whose target sits
+   at the clamp (1.0 in float, 255 in 8-bit) carries no information about how far past
+   1 the model is, so that channel of that pixel is left out by default.
+2. Parameters are solved in an unconstrained space matching their range (see
+   ``_params``); the Jacobian is exact, in forward mode.
+3. Separable least squares (variable projection), the default where it applies: the
+   unclamped image is linear in the colors (material and light colors, one channel
+   each), so for given nonlinear parameters (shininess, attenuation, spot exponent,
+   light position) the colors are solved in closed form, one small least-squares
+   problem per channel, and the solver only sees the nonlinear parameters. It does not
+   apply when a material color and a light color of the same term are both free (only
+   their product appears). If the clamp is active on the pixels used, or a color comes
+   out negative, the plain solve over all parameters finishes from there.
+4. Standard errors come from the Jacobian at the optimum and the noise level (the
+   residual RMS, or the ``noise`` given). Identifiability comes from the singular
+   values of the Jacobian with columns scaled to the parameters' sizes: a direction is
+   undetermined when it is numerically singular, or when the noise leaves it
+   uncertain by more than ``tolerance`` (relative). The noise level used there is at
+   least the target's quantization (1/255 steps for 8-bit images, float precision
+   otherwise), so a noise-free fit still reports parameters that only trade off.
+
+Solver failures never escape as NaN values or exceptions: solves run with
+``throw=False`` and the optimistix status is reported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+from ._geometry import Fragments, MeshFragments
+from ._params import (
+    Param,
+    bilinear_pairs,
+    initial,
+    inject,
+    resolve,
+    split,
+    to_natural,
+    to_unconstrained,
+)
+from ._render import fragments as compute_fragments
+from ._render import shade_samples
+from ._scene import Scene, cast
+
+STATUS_NAMES = (
+    "successful",
+    "nonlinear_max_steps_reached",
+    "nonlinear_divergence",
+    "nonfinite",
+    "max_steps_reached",
+    "singular",
+    "breakdown",
+    "stagnation",
+    "conlim",
+    "nonfinite_input",
+)
+
+
+class View(NamedTuple):
+    """One image to fit: the scene that made it (holding this view's fixed values) and
+    the target image ``(H, W, C)``; ``weight`` (``(H, W)`` or ``(H, W, C)``) scales each
+    pixel's residual."""
+
+    scene: Scene
+    image: Any
+    weight: Any = None
+
+
+@dataclasses.dataclass
+class FitResult:
+    """What a fit found, how sure it is, and what the images cannot determine.
+
+    ``params`` and ``stderr`` map parameter names to values (lists for colors and
+    positions); an undetermined parameter's standard error is ``inf``.
+    ``correlation`` is over ``components`` (one name per fitted number).
+    ``undetermined`` lists groups of parameter names that the images do not separate;
+    ``report`` says so in sentences.
+    """
+
+    scene: Scene
+    scenes: list[Scene]
+    params: dict[str, Any]
+    stderr: dict[str, Any]
+    components: list[str]
+    values: np.ndarray
+    errors: np.ndarray
+    covariance: np.ndarray
+    correlation: np.ndarray
+    status: str
+    converged: bool
+    steps: int
+    rms: float
+    residuals: int
+    noise: float
+    noise_source: str
+    rank: int
+    condition_number: float
+    singular_values: np.ndarray
+    undetermined: list[list[str]]
+    report: list[str]
+    method: str
+    seconds: float
+    compile_seconds: float
+
+    def to_json(self) -> dict:
+        """The ``diffshade fit --json`` object (an undetermined standard error is null)."""
+
+        def plain(v: Any) -> Any:
+            a = np.asarray(v, dtype=float)
+            if a.ndim == 0:
+                return float(a) if np.isfinite(a) else None
+            return [float(x) if np.isfinite(x) else None for x in a]
+
+        return {
+            "params": {k: plain(v) for k, v in self.params.items()},
+            "stderr": {k: plain(v) for k, v in self.stderr.items()},
+            "status": self.status,
+            "converged": self.converged,
+            "steps": self.steps,
+            "rms": self.rms,
+            "seconds": self.seconds,
+            "compile_seconds": self.compile_seconds,
+            "undetermined": self.undetermined,
+            "method": self.method,
+            "noise": self.noise,
+            "rank": self.rank,
+            "condition_number": self.condition_number
+            if math.isfinite(self.condition_number)
+            else None,
+            "report": self.report,
+        }
+
+    def summary(self) -> str:
+        """A readable table: value and standard error per parameter, then the status."""
+        lines = [f"{'parameter':34s} {'value':>26s} {'std. error':>26s}"]
+        for name in self.params:
+            lines.append(
+                f"{name:34s} {_fmt(self.params[name]):>26s} {_fmt(self.stderr[name]):>26s}"
+            )
+        lines.append(
+            f"status {self.status} after {self.steps} steps ({self.method}); residual RMS "
+            f"{self.rms:.3g} over {self.residuals} samples; noise {self.noise:.3g} "
+            f"({self.noise_source}); {1e3 * self.seconds:.2f} ms (compile "
+            f"{self.compile_seconds:.2f} s)"
+        )
+        lines += [f"note: {r}" for r in self.report]
+        return "\n".join(lines)
+
+
+def _fmt(v: Any) -> str:
+    a = np.atleast_1d(np.asarray(v, dtype=float))
+    text = ", ".join("undetermined" if not np.isfinite(x) else f"{x:.6g}" for x in a)
+    return text if a.size == 1 else f"[{text}]"
+
+
+# ------------------------------------------------------------------------- problem
+
+
+class _View(eqx.Module):
+    scene: Scene
+    frags: Fragments | MeshFragments
+    target: jax.Array
+    sqrt_w: jax.Array
+
+
+class _Problem(eqx.Module):
+    views: tuple[_View, ...]
+    params: tuple[Param, ...] = eqx.field(static=True)
+    linear: tuple[int, ...] = eqx.field(static=True)  # indices of closed-form colors
+
+
+def _model(view: _View, scene: Scene) -> tuple[jax.Array, jax.Array]:
+    color, terms = shade_samples(scene, view.frags)
+    return color, terms
+
+
+def _residuals(theta: jax.Array, problem: _Problem) -> jax.Array:
+    out = []
+    for v in problem.views:
+        color, _ = _model(v, inject(v.scene, problem.params, theta))
+        out.append((v.sqrt_w * (color - v.target)).reshape(-1))
+    return jnp.concatenate(out)
+
+
+def _natural(problem_params: Sequence[Param], u: jax.Array) -> jax.Array:
+    return jnp.concatenate(
+        [to_natural(p, x) for p, x in zip(problem_params, split(problem_params, u), strict=True)]
+    )
+
+
+def _unconstrained(params: Sequence[Param], x: jax.Array) -> jax.Array:
+    return jnp.concatenate(
+        [to_unconstrained(p, v) for p, v in zip(params, split(params, x), strict=True)]
+    )
+
+
+def _plain_residuals(u: jax.Array, problem: _Problem) -> jax.Array:
+    return _residuals(_natural(problem.params, u), problem)
+
+
+# ------------------------------------------------------------- separable (VP) part
+
+
+def _owner_of_part(part: str, light: int | None, linear: Sequence[Param]) -> int | None:
+    """Which free color multiplies a part of the lighting equation (or None: fixed)."""
+    wanted = {
+        "emission": ["material.emission"],
+        "global_ambient": ["material.ambient", "light_model.ambient"],
+        "ambient": ["material.ambient", f"lights[{light}].ambient"],
+        "diffuse": ["material.diffuse", f"lights[{light}].diffuse"],
+        "specular": ["material.specular", f"lights[{light}].specular"],
+    }[part]
+    for k, p in enumerate(linear):
+        if p.name in wanted:
+            return k
+    return None
+
+
+def _parts(terms: Any) -> list[tuple[str, int | None, jax.Array]]:
+    out = [("emission", None, terms.emission), ("global_ambient", None, terms.global_ambient)]
+    for i, (a, d, s) in enumerate(zip(terms.ambient, terms.diffuse, terms.specular, strict=True)):
+        out += [("ambient", i, a), ("diffuse", i, d), ("specular", i, s)]
+    return out
+
+
+def _separable(u_nonlinear: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:
+    """Variable projection: the closed-form colors for given nonlinear parameters, and
+    the residuals at them. The colors are set to 1 for one lighting evaluation, whose
+    parts are then the basis images; each channel is a small least-squares problem."""
+    nonlinear = [p for k, p in enumerate(problem.params) if k not in problem.linear]
+    linear = [problem.params[k] for k in problem.linear]
+    theta_n = _natural(nonlinear, u_nonlinear) if nonlinear else None
+    ones = jnp.ones(sum(p.size for p in linear))
+    bases, fixed, targets, weights = [], [], [], []
+    for v in problem.views:
+        scene = v.scene if theta_n is None else inject(v.scene, nonlinear, theta_n)
+        scene = inject(scene, linear, ones.astype(scene.dtype))
+        _, terms = _model(v, scene)
+        c = v.target.shape[-1]
+        b = jnp.zeros_like(v.target)
+        basis = [jnp.zeros_like(v.target) for _ in linear]
+        for part, light, value in _parts(terms):
+            k = _owner_of_part(part, light, linear)
+            if k is None:
+                b = b + value
+            else:
+                basis[k] = basis[k] + value
+        # One column per fitted number: component j of a color lives in channel j.
+        cols = []
+        for k, p in enumerate(linear):
+            for j in range(p.size):
+                ch = j if c == 3 else 0
+                cols.append((ch, basis[k][:, ch]))
+        bases.append(cols)
+        fixed.append(b)
+        targets.append(v.target)
+        weights.append(v.sqrt_w**2)
+    n_lin = len(bases[0])
+    theta = [jnp.zeros((), fixed[0].dtype)] * n_lin
+    channels = fixed[0].shape[-1]
+    for ch in range(channels):
+        idx = [j for j in range(n_lin) if bases[0][j][0] == ch]
+        if not idx:
+            continue
+        G = jnp.zeros((len(idx), len(idx)), fixed[0].dtype)
+        rhs = jnp.zeros((len(idx),), fixed[0].dtype)
+        for cols, b, y, w in zip(bases, fixed, targets, weights, strict=True):
+            wc, yc = w[:, ch], y[:, ch] - b[:, ch]
+            A = jnp.stack([cols[j][1] for j in idx])  # (m, n)
+            G = G + (A * wc) @ A.T
+            rhs = rhs + (A * wc) @ yc
+        # A small symmetric system; an unseen color (zero column) gets 0, not NaN.
+        scale = jnp.maximum(jnp.max(jnp.abs(jnp.diag(G))), jnp.finfo(G.dtype).tiny)
+        sol = jnp.linalg.pinv(G / scale, rtol=1e3 * jnp.finfo(G.dtype).eps) @ (rhs / scale)
+        for j, x in zip(idx, sol, strict=True):
+            theta[j] = x
+    theta_l = jnp.stack(theta)
+    res = []
+    for cols, b, y, v in zip(bases, fixed, targets, problem.views, strict=True):
+        pred = b
+        for j, (ch, col) in enumerate(cols):
+            pred = pred.at[:, ch].add(theta_l[j] * col)
+        res.append((v.sqrt_w * (pred - y)).reshape(-1))
+    return jnp.concatenate(res), theta_l
+
+
+def _assemble(problem: _Problem, u_nonlinear: jax.Array, theta_l: jax.Array) -> jax.Array:
+    """Natural values of all parameters from the nonlinear (unconstrained) and linear
+    (closed-form) parts, in the order of ``problem.params``."""
+    nonlinear = [p for k, p in enumerate(problem.params) if k not in problem.linear]
+    theta_n = split(nonlinear, _natural(nonlinear, u_nonlinear)) if nonlinear else []
+    theta_lin = split([problem.params[k] for k in problem.linear], theta_l)
+    out, ni, li = [], 0, 0
+    for k in range(len(problem.params)):
+        if k in problem.linear:
+            out.append(theta_lin[li])
+            li += 1
+        else:
+            out.append(theta_n[ni])
+            ni += 1
+    return jnp.concatenate(out)
+
+
+# --------------------------------------------------------------------------- solves
+
+
+def _run_solver(fn: Any, solver: Any, y0: jax.Array, problem: _Problem, max_steps: int):
+    if isinstance(solver, optx.AbstractLeastSquaresSolver):
+        sol = optx.least_squares(fn, solver, y0, problem, max_steps=max_steps, throw=False)
+    else:
+
+        def loss(y: jax.Array, args: _Problem) -> jax.Array:
+            r = fn(y, args)
+            return 0.5 * jnp.sum(r * r)
+
+        sol = optx.minimise(loss, solver, y0, problem, max_steps=max_steps, throw=False)
+    value = jnp.where(jnp.all(jnp.isfinite(sol.value)), sol.value, y0)
+    return value, sol.result, sol.stats["num_steps"]
+
+
+def _is_result(result: Any, name: str) -> jax.Array:
+    return result == getattr(optx.RESULTS, name)
+
+
+@eqx.filter_jit
+def _solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, separable: bool):
+    """The whole solve, compiled once per problem structure: the separable solve (if
+    asked) followed, where needed, by the plain solve; then the Jacobian at the optimum
+    in natural parameters."""
+    if separable:
+        nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
+        un0 = (
+            jnp.concatenate([split(problem.params, u0)[k] for k in nonlinear])
+            if nonlinear
+            else jnp.zeros((0,), u0.dtype)
+        )
+        if nonlinear:
+            un, result, steps = _run_solver(
+                lambda y, p: _separable(y, p)[0], solver, un0, problem, max_steps
+            )
+        else:
+            un, result, steps = un0, optx.RESULTS.successful, jnp.array(0)
+        _, theta_l = _separable(un, problem)
+        theta = _assemble(problem, un, theta_l)
+        # Is the closed form valid here? Colors >= 0, and the clamp inactive on the
+        # pixels used (the closed form assumes the unclamped, linear image).
+        clamped = _residuals(theta, problem)
+        linear_model = _separable(un, problem)[0]
+        gap = jnp.max(jnp.abs(clamped - linear_model))
+        tol = 100 * jnp.finfo(theta.dtype).eps * (1 + jnp.max(jnp.abs(clamped)))
+        valid = (
+            (jnp.min(theta_l, initial=jnp.inf) >= 0) & (gap <= tol) & jnp.all(jnp.isfinite(theta))
+        )
+        u_start = _unconstrained(problem.params, theta)
+
+        def polish(_: Any):
+            return _run_solver(_plain_residuals, solver, u_start, problem, max_steps)
+
+        def keep(_: Any):
+            return u_start, result, steps
+
+        u, result, more = jax.lax.cond(valid, keep, polish, None)
+        steps = jnp.where(valid, steps, steps + more)
+        fell_back = jnp.logical_not(valid)
+    else:
+        u, result, steps = _run_solver(_plain_residuals, solver, u0, problem, max_steps)
+        fell_back = jnp.array(False)
+    theta = _natural(problem.params, u)
+    r = _residuals(theta, problem)
+    J = jax.jacfwd(_residuals)(theta, problem)
+    return theta, result, steps, r, J, fell_back
+
+
+# --------------------------------------------------------------------------- public
+
+
+def default_solver() -> optx.LevenbergMarquardt:
+    """Levenberg-Marquardt with tight tolerances and a QR solve of each damped step."""
+    return optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12, linear_solver=lx.QR())
+
+
+def srgb_to_linear(v: np.ndarray) -> np.ndarray:
+    """Decode sRGB-encoded values (IEC 61966-2-1) to linear ones."""
+    v = np.asarray(v, dtype=np.float64)
+    return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
+
+
+def _as_views(views: Any) -> list[View]:
+    if isinstance(views, View):
+        return [views]
+    if isinstance(views, tuple) and len(views) in (2, 3) and isinstance(views[0], Scene):
+        return [View(*views)]
+    out = []
+    for k, v in enumerate(views):
+        if isinstance(v, View):
+            out.append(v)
+        elif isinstance(v, tuple | list) and len(v) in (2, 3) and isinstance(v[0], Scene):
+            out.append(View(*v))
+        else:
+            raise ValueError(f"views[{k}]: expected (scene, image) or View, got {type(v).__name__}")
+    if not out:
+        raise ValueError("views: at least one (scene, image) pair is needed")
+    return out
+
+
+def _prepare_view(
+    k: int, view: View, dtype: Any, exclude_saturated: bool, srgb: bool
+) -> tuple[_View, float]:
+    scene = cast(view.scene, dtype)
+    image = np.asarray(view.image)
+    c = scene.shape[2]
+    h, w = scene.viewport.height, scene.viewport.width
+    is_8bit = image.dtype == np.uint8
+    if image.ndim == 2:
+        image = image[..., None]
+    if image.ndim != 3 or image.shape[:2] != (h, w) or image.shape[2] < c:
+        raise ValueError(
+            f"views[{k}].image: expected shape ({h}, {w}, {c}) to match the scene's viewport "
+            f"and channels, got {image.shape}"
+        )
+    image = image[..., :c].astype(np.float64)
+    if is_8bit:
+        image = image / 255.0
+    quantum = _quantum(image, is_8bit, view.image)
+    if srgb:
+        image = srgb_to_linear(image)
+    frags = compute_fragments(scene).compact()
+    pix = np.asarray(frags.pixels)
+    target = image.reshape(-1, c)[pix]
+    weight = np.ones_like(target)
+    if view.weight is not None:
+        wt = np.asarray(view.weight, dtype=np.float64)
+        wt = wt[..., None] if wt.ndim == 2 else wt
+        if wt.shape[:2] != (h, w) or not np.all(np.isfinite(wt)) or np.any(wt < 0):
+            raise ValueError(
+                f"views[{k}].weight: expected finite weights >= 0 of shape ({h}, {w}) or "
+                f"({h}, {w}, {c})"
+            )
+        weight = weight * np.broadcast_to(wt, (h, w, c)).reshape(-1, c)[pix]
+    bad = ~np.isfinite(target)
+    weight[bad] = 0.0  # a NaN in the target is a pixel to ignore, never a NaN result
+    target = np.where(bad, 0.0, target)
+    if exclude_saturated and scene.clamp:
+        weight[target >= 1.0 - 1e-7] = 0.0
+    return (
+        _View(
+            scene=scene,
+            frags=frags,
+            target=jnp.asarray(target, dtype),
+            sqrt_w=jnp.asarray(np.sqrt(weight), dtype),
+        ),
+        quantum,
+    )
+
+
+def _quantum(image: np.ndarray, is_8bit: bool, original: Any) -> float:
+    """The target's quantization noise (standard deviation of a uniform rounding error)."""
+    if is_8bit or (
+        np.all(np.isfinite(image))
+        and np.allclose(image * 255, np.round(image * 255), atol=1e-6)
+        and image.size > 16
+    ):
+        return 1 / 255 / math.sqrt(12)
+    eps = (
+        np.finfo(np.asarray(original).dtype).eps
+        if np.issubdtype(np.asarray(original).dtype, np.floating)
+        else np.finfo(np.float32).eps
+    )
+    return float(eps) * max(1.0, float(np.nanmax(np.abs(image)))) / math.sqrt(12)
+
+
+def fit(
+    views: Any,
+    free: Any,
+    solver: Any = None,
+    *,
+    noise: float | None = None,
+    separable: bool | str = "auto",
+    exclude_saturated: bool = True,
+    srgb: bool = False,
+    max_steps: int = 256,
+    tolerance: float = 0.1,
+    dtype: Any = None,
+) -> FitResult:
+    """Fit the ``free`` parameters to one or more views.
+
+    - ``views``: ``(scene, image)``, a :class:`View`, or a sequence of them. Each view's
+      scene holds its own fixed values; a free parameter is one unknown shared by all
+      views, starting from the first view's value.
+    - ``free``: parameter names (``"material.diffuse,material.shininess"`` or a list),
+      or a function returning leaves of the scene, as for ``eqx.tree_at``
+      (``lambda s: (s.material.diffuse, s.material.shininess)``).
+    - ``solver``: any optimistix least-squares solver or minimiser (default
+      :func:`default_solver`, Levenberg-Marquardt); e.g. ``optx.GaussNewton``,
+      ``optx.Dogleg``, ``optx.BFGS``, ``optx.OptaxMinimiser(optax.adam(1e-2), ...)``.
+    - ``noise``: the images' noise standard deviation, if known; otherwise estimated
+      from the residuals (and never below the images' quantization).
+    - ``separable``: ``"auto"`` (closed-form colors where that applies), ``True``
+      (require it) or ``False`` (the plain solve over all parameters).
+    - ``exclude_saturated``: leave out channels of pixels whose target is at the clamp
+      (while the scene clamps): they do not say how far past 1 the model is.
+    - ``srgb``: decode sRGB-encoded 8-bit targets (photographs) to linear values first;
+      renders from OpenGL and diffshade are not sRGB-encoded.
+    - ``tolerance``: a direction of parameter space is undetermined when its relative
+      standard error exceeds this.
+    - ``dtype``: the precision of the solve (default: JAX's default float).
+    """
+    views = _as_views(views)
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    first = views[0].scene
+    params = resolve(first, free)
+    for k, v in enumerate(views[1:], 1):
+        if v.scene.channels != first.channels:
+            raise ValueError(f"views[{k}].scene.channels differs from views[0]'s")
+        resolve(v.scene, [p.name for p in params])  # the names must exist in every view
+    solver = default_solver() if solver is None else solver
+    if not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
+        raise ValueError(
+            f"solver must be an optimistix least-squares solver or minimiser, got {solver!r}"
+        )
+    pairs = bilinear_pairs(params)
+    colors = tuple(k for k, p in enumerate(params) if p.kind == "color")
+    if separable is True and (pairs or not colors):
+        raise ValueError(
+            "separable=True: needs free colors, and no material color free together with a "
+            f"light color of the same term (got {pairs})"
+        )
+    use_separable = bool(separable) and bool(colors) and not pairs
+    prepared = [_prepare_view(k, v, dtype, exclude_saturated, srgb) for k, v in enumerate(views)]
+    problem = _Problem(
+        views=tuple(p[0] for p in prepared),
+        params=params,
+        linear=colors if use_separable else (),
+    )
+    quantum = max(p[1] for p in prepared)
+    u0 = jnp.asarray(_unconstrained(params, jnp.asarray(initial(first, params), dtype)), dtype)
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(_solve(problem, u0, solver, max_steps, use_separable))
+    t1 = time.perf_counter()
+    out = jax.block_until_ready(_solve(problem, u0, solver, max_steps, use_separable))
+    t2 = time.perf_counter()
+    seconds = t2 - t1
+    compile_seconds = max(0.0, (t1 - t0) - seconds)
+    theta, result, steps, r, J, fell_back = out
+    return _report(
+        problem,
+        views,
+        params,
+        theta,
+        result,
+        int(steps),
+        np.asarray(r),
+        np.asarray(J),
+        bool(fell_back),
+        use_separable,
+        noise,
+        quantum,
+        tolerance,
+        seconds,
+        compile_seconds,
+    )
+
+
+# --------------------------------------------------------------------- uncertainty
+
+
+def _status_name(result: Any) -> str:
+    for name in STATUS_NAMES:
+        if hasattr(optx.RESULTS, name) and bool(_is_result(result, name)):
+            return name
+    return "unknown"
+
+
+def _report(
+    problem: _Problem,
+    views: list[View],
+    params: tuple[Param, ...],
+    theta: jax.Array,
+    result: Any,
+    steps: int,
+    r: np.ndarray,
+    J: np.ndarray,
+    fell_back: bool,
+    separable: bool,
+    noise: float | None,
+    quantum: float,
+    tolerance: float,
+    seconds: float,
+    compile_seconds: float,
+) -> FitResult:
+    theta = np.asarray(theta, dtype=np.float64)
+    used = np.concatenate([np.asarray(v.sqrt_w).reshape(-1) > 0 for v in problem.views])
+    r, J = r[used], J[used]
+    n, p = J.shape
+    status = _status_name(result)
+    finite = bool(np.all(np.isfinite(theta)) and np.all(np.isfinite(J)) and np.all(np.isfinite(r)))
+    if not finite:  # never hand back NaN: report the start instead
+        theta = np.asarray(initial(views[0].scene, params), dtype=np.float64)
+        J = np.nan_to_num(J)
+        r = np.nan_to_num(r)
+        status = "nonfinite" if status == "successful" else status
+    rss = float(r @ r)
+    rms = math.sqrt(rss / n) if n else float("nan")
+    dof = max(n - p, 1)
+    if noise is not None:
+        sigma, source = float(noise), "given"
+    else:
+        sigma, source = math.sqrt(rss / dof) if n else 0.0, "residuals"
+    sigma_id = max(sigma, quantum)  # for identifiability: never below the quantization
+    scale = np.maximum(np.abs(theta), 1e-3)
+    Js = J * scale
+    if n == 0 or not np.any(Js):
+        s = np.zeros(p)
+        Vt = np.eye(p)
+    else:
+        _, s, Vt = np.linalg.svd(Js, full_matrices=False)
+    smax = float(s[0]) if p else 0.0
+    eps = np.finfo(np.float64 if theta.dtype == np.float64 else np.float32).eps
+    dtype_eps = float(np.finfo(np.asarray(problem.views[0].target).dtype).eps)
+    singular = s <= smax * max(1e3 * eps, 10 * dtype_eps) if smax > 0 else np.ones(p, bool)
+    uncertain = sigma_id / np.maximum(s, 1e-300) > tolerance
+    bad = singular | uncertain
+    rank = int(np.sum(~singular))
+    cond = float(smax / s[-1]) if p and s[-1] > 0 else float("inf")
+    # Covariance in natural units from the well-determined directions.
+    inv = np.zeros(p)
+    inv[~bad] = 1 / s[~bad] ** 2
+    cov_s = (Vt.T * inv) @ Vt
+    cov = cov_s * np.outer(scale, scale) * sigma**2
+    err = np.sqrt(np.maximum(np.diag(cov), 0))
+    comp_names = [c for q in params for c in q.components]
+    owners = [q.name for q in params for _ in q.components]
+    groups: list[set[str]] = []
+    for k in np.flatnonzero(bad):
+        v = np.abs(Vt[k])
+        members = {owners[j] for j in np.flatnonzero(v >= 0.2 * v.max())}
+        for j in np.flatnonzero(v >= 0.2 * v.max()):
+            err[j] = np.inf
+        merged = [g for g in groups if g & members]
+        for g in merged:
+            members |= g
+            groups.remove(g)
+        groups.append(members)
+    order = {q.name: i for i, q in enumerate(params)}
+    undetermined = [sorted(g, key=order.__getitem__) for g in groups]
+    d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    corr = cov / np.outer(d, d)
+    corr[~np.isfinite(corr)] = 0.0
+    np.fill_diagonal(corr, 1.0)
+    report = [_explain(g, views[0].scene, len(views)) for g in undetermined]
+    if fell_back:
+        report.append(
+            "the closed-form colors did not hold here (the clamp is active on pixels used, or "
+            "a color came out negative), so the plain solve over all parameters finished"
+        )
+    fitted = []
+    for v in views:
+        fitted.append(inject(cast(v.scene, jnp.asarray(theta).dtype), params, jnp.asarray(theta)))
+    values = {}
+    errors = {}
+    for q, val, e in zip(params, split(params, theta), split(params, err), strict=True):
+        values[q.name] = float(val[0]) if q.size == 1 else np.asarray(val).tolist()
+        errors[q.name] = float(e[0]) if q.size == 1 else np.asarray(e).tolist()
+    method = "separable" if separable and not fell_back else "plain"
+    if separable and fell_back:
+        method = "separable, then plain"
+    return FitResult(
+        scene=fitted[0],
+        scenes=fitted,
+        params=values,
+        stderr=errors,
+        components=comp_names,
+        values=theta,
+        errors=err,
+        covariance=cov,
+        correlation=corr,
+        status=status,
+        converged=status == "successful",
+        steps=steps,
+        rms=rms,
+        residuals=n,
+        noise=sigma,
+        noise_source=source,
+        rank=rank,
+        condition_number=cond,
+        singular_values=s,
+        undetermined=undetermined,
+        report=report,
+        method=method,
+        seconds=seconds,
+        compile_seconds=compile_seconds,
+    )
+
+
+def _explain(group: list[str], scene: Scene, n_views: int) -> str:
+    """A plain sentence about one undetermined group of parameters."""
+    att = [g for g in group if g.endswith("_attenuation")]
+    colors = [
+        g for g in group if g.rsplit(".", 1)[1] in ("ambient", "diffuse", "specular", "emission")
+    ]
+    if len(group) == 1:
+        return (
+            f"{group[0]}: not determined by these images (it has no visible effect, or too "
+            "little for the noise level)"
+        )
+    if att and len(att) == len(group):
+        light = att[0].split(".")[0]
+        where = "a single light distance" if n_views == 1 else "these light distances"
+        return (
+            f"{light} attenuation: {where} determine only a combination of "
+            f"{', '.join(g.split('.')[1] for g in att)}; hold one fixed (usually "
+            "constant_attenuation = 1) or add views with the light at other distances"
+        )
+    if att and colors:
+        return (
+            f"{', '.join(group)}: the light's color and the overall scale of its attenuation "
+            "coefficients trade off (only their ratio is seen); hold one of them fixed"
+        )
+    if len(colors) == len(group) == 2:
+        return f"{group[0]} and {group[1]}: only their product is determined by these images"
+    return f"{', '.join(group)}: these images do not separate them (they trade off)"

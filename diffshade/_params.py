@@ -1,0 +1,193 @@
+"""Free parameters of a fit: their names, where they live in a scene, and their ranges.
+
+A free parameter is named as on the command line: ``material.diffuse``,
+``lights[0].linear_attenuation``, ``light_model.ambient``. Colors are fitted as their
+RGB part (3 numbers; alpha stays fixed) or one number in mono, a light position as its
+xyz (w stays fixed), everything else as one number.
+
+Each is solved in an unconstrained space that matches its valid range: colors,
+attenuation coefficients, shininess and the spot exponent are >= 0 and solved as
+``log``; positions are unbounded. A start on the boundary (a value of exactly 0) is
+moved inside to :data:`BOUNDARY_OFFSET`, so its logarithm is finite.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._scene import Scene
+
+BOUNDARY_OFFSET = 1e-3
+
+MATERIAL_KEYS = ("ambient", "diffuse", "specular", "emission", "shininess")
+LIGHT_KEYS = (
+    "ambient",
+    "diffuse",
+    "specular",
+    "position",
+    "constant_attenuation",
+    "linear_attenuation",
+    "quadratic_attenuation",
+    "spot_exponent",
+)
+COLORS = ("ambient", "diffuse", "specular", "emission")
+_NAME = re.compile(r"^(material|light_model|lights\[(\d+)\])\.([a-z_]+)$")
+
+
+class Param(NamedTuple):
+    """One free parameter: its name, how many numbers it has, and how it is solved."""
+
+    name: str
+    size: int
+    kind: str  # "color", "position" or "positive"
+
+    @property
+    def components(self) -> list[str]:
+        if self.size == 1:
+            return [self.name]
+        return [f"{self.name}[{k}]" for k in range(self.size)]
+
+
+def allowed_names(scene: Scene) -> list[str]:
+    names = [f"material.{k}" for k in MATERIAL_KEYS]
+    for i in range(len(scene.lights)):
+        names += [f"lights[{i}].{k}" for k in LIGHT_KEYS]
+    return names + ["light_model.ambient"]
+
+
+def _owner(scene: Scene, name: str) -> tuple[Callable[[Scene], Any], str]:
+    m = _NAME.match(name)
+    if m is None or name not in allowed_names(scene):
+        allowed = ", ".join(allowed_names(scene))
+        raise ValueError(f"free parameter {name!r} is not one of: {allowed}")
+    head, index, key = m.group(1), m.group(2), m.group(3)
+    if head == "material":
+        return (lambda s: s.material), key
+    if head == "light_model":
+        return (lambda s: s.light_model), key
+    i = int(index)
+    return (lambda s: s.lights[i]), key
+
+
+def param(scene: Scene, name: str) -> Param:
+    _, key = _owner(scene, name)
+    if key in COLORS:
+        return Param(name, 3 if scene.channels == "rgb" else 1, "color")
+    if key == "position":
+        return Param(name, 3, "position")
+    return Param(name, 1, "positive")
+
+
+def get_leaf(scene: Scene, name: str) -> jax.Array:
+    owner, key = _owner(scene, name)
+    return getattr(owner(scene), key)
+
+
+def get(scene: Scene, p: Param) -> jax.Array:
+    """The fitted numbers of ``p`` in ``scene``: RGB of a color, xyz of a position."""
+    leaf = get_leaf(scene, p.name)
+    if p.kind in ("color", "position") and leaf.ndim == 1:
+        return leaf[:3]
+    return jnp.reshape(leaf, (p.size,))
+
+
+def put(scene: Scene, p: Param, value: jax.Array) -> Scene:
+    """``scene`` with ``p`` set to ``value`` (alpha and w kept)."""
+    owner, key = _owner(scene, p.name)
+    leaf = getattr(owner(scene), key)
+    if p.kind in ("color", "position") and leaf.ndim == 1:
+        new = leaf.at[:3].set(value.astype(leaf.dtype))
+    else:
+        new = jnp.reshape(value, leaf.shape).astype(leaf.dtype)
+    return eqx.tree_at(lambda s: getattr(owner(s), key), scene, new)
+
+
+def names_from_where(scene: Scene, where: Callable[[Scene], Any]) -> list[str]:
+    """The parameter names of the leaves that ``where`` picks (``eqx.tree_at`` style)."""
+    picked = where(scene)
+    picked = picked if isinstance(picked, tuple | list) else (picked,)
+    by_id = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(scene)[0]:
+        by_id[id(leaf)] = jax.tree_util.keystr(path).lstrip(".")
+    names = []
+    for leaf in picked:
+        if id(leaf) not in by_id:
+            raise ValueError("free: the function must return leaves of the scene it is given")
+        names.append(by_id[id(leaf)])
+    return names
+
+
+def resolve(scene: Scene, free: Any) -> tuple[Param, ...]:
+    """Free parameters from names (a comma-separated string or a sequence) or from a
+    function of the scene returning its leaves."""
+    if callable(free):
+        names = names_from_where(scene, free)
+    elif isinstance(free, str):
+        names = [n.strip() for n in free.split(",") if n.strip()]
+    elif isinstance(free, Sequence):
+        names = list(free)
+    else:
+        raise ValueError(f"free must be parameter names or a function of the scene, got {free!r}")
+    if not names:
+        raise ValueError("free: no parameters given")
+    if len(set(names)) != len(names):
+        raise ValueError(f"free: a parameter is named twice in {names}")
+    return tuple(param(scene, n) for n in names)
+
+
+def to_unconstrained(p: Param, x: jax.Array) -> jax.Array:
+    if p.kind == "position":
+        return x
+    return jnp.log(jnp.maximum(x, BOUNDARY_OFFSET))
+
+
+def to_natural(p: Param, u: jax.Array) -> jax.Array:
+    if p.kind == "position":
+        return u
+    return jnp.exp(u)
+
+
+def split(params: Sequence[Param], flat: jax.Array) -> list[jax.Array]:
+    out, k = [], 0
+    for p in params:
+        out.append(flat[k : k + p.size])
+        k += p.size
+    return out
+
+
+def inject(scene: Scene, params: Sequence[Param], natural: jax.Array) -> Scene:
+    for p, v in zip(params, split(params, natural), strict=True):
+        scene = put(scene, p, v)
+    return scene
+
+
+def initial(scene: Scene, params: Sequence[Param]) -> np.ndarray:
+    """The natural starting values from ``scene``, with boundary starts moved inside."""
+    values = []
+    for p in params:
+        v = np.asarray(get(scene, p), dtype=float)
+        if p.kind != "position":
+            v = np.maximum(v, BOUNDARY_OFFSET)
+        values.append(v)
+    return np.concatenate(values)
+
+
+def bilinear_pairs(params: Sequence[Param]) -> list[tuple[str, str]]:
+    """Pairs of free colors that only appear as a product in the lighting equation: a
+    material color and a light color (or the global ambient) of the same term. Such a
+    pair is neither identifiable nor linear, so it cannot be solved in closed form."""
+    colors = [p for p in params if p.kind == "color"]
+    out = []
+    for a in colors:
+        for b in colors:
+            ka, kb = a.name.rsplit(".", 1)[1], b.name.rsplit(".", 1)[1]
+            if a.name.startswith("material.") and not b.name.startswith("material.") and ka == kb:
+                out.append((a.name, b.name))
+    return out
