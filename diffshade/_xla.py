@@ -3,8 +3,9 @@
 Measured on the project's 2-core machines (AMD EPYC, AVX2;
 ``experiments/bench_forward.py`` prints the comparison): XLA's YNNPACK reduction
 fusions made the reverse-mode gradient of an image loss 2.8x slower than XLA's own
-reduction loops. The flag changes code generation only, not results beyond rounding. XLA reads them once, when its CPU backend starts, so
-they must be set before the first JAX computation of the process.
+reduction loops. The flag changes code generation only, not results beyond rounding.
+XLA reads its flags once, when its CPU backend starts, so they must be set before the
+first JAX computation of the process.
 """
 
 from __future__ import annotations
