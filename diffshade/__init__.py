@@ -12,6 +12,7 @@ from ._fit import FitResult as FitResult
 from ._fit import View as View
 from ._fit import default_solver as default_solver
 from ._fit import fit as fit
+from ._fit import make_solver as make_solver
 from ._fit import srgb_to_linear as srgb_to_linear
 from ._geometry import Fragments as Fragments
 from ._geometry import MeshFragments as MeshFragments

@@ -244,20 +244,17 @@ def _parts(terms: Any) -> list[tuple[str, int | None, jax.Array]]:
     return out
 
 
-def _separable(u_nonlinear: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:
-    """Variable projection: the closed-form colors for given nonlinear parameters, and
-    the residuals at them. The colors are set to 1 for one lighting evaluation, whose
-    parts are then the basis images; each channel is a small least-squares problem."""
+def _bases(theta_n: jax.Array | None, problem: _Problem) -> list[tuple[jax.Array, jax.Array]]:
+    """Per view: the basis images (K of shape ``(n, C)``) of the K free colors (each color set to
+    1, one lighting evaluation, its parts sorted by the color they scale) and the fixed
+    remainder ``(n, C)``."""
     nonlinear = [p for k, p in enumerate(problem.params) if k not in problem.linear]
     linear = [problem.params[k] for k in problem.linear]
-    theta_n = _natural(nonlinear, u_nonlinear) if nonlinear else None
-    ones = jnp.ones(sum(p.size for p in linear))
-    bases, fixed, targets, weights = [], [], [], []
+    out = []
     for v in problem.views:
         scene = v.scene if theta_n is None else inject(v.scene, nonlinear, theta_n)
-        scene = inject(scene, linear, ones.astype(scene.dtype))
+        scene = inject(scene, linear, jnp.ones(sum(p.size for p in linear), scene.dtype))
         _, terms = _model(v, scene)
-        c = v.target.shape[-1]
         b = jnp.zeros_like(v.target)
         basis = [jnp.zeros_like(v.target) for _ in linear]
         for part, light, value in _parts(terms):
@@ -266,43 +263,62 @@ def _separable(u_nonlinear: jax.Array, problem: _Problem) -> tuple[jax.Array, ja
                 b = b + value
             else:
                 basis[k] = basis[k] + value
-        # One column per fitted number: component j of a color lives in channel j.
-        cols = []
-        for k, p in enumerate(linear):
-            for j in range(p.size):
-                ch = j if c == 3 else 0
-                cols.append((ch, basis[k][:, ch]))
-        bases.append(cols)
-        fixed.append(b)
-        targets.append(v.target)
-        weights.append(v.sqrt_w**2)
-    n_lin = len(bases[0])
-    theta = [jnp.zeros((), fixed[0].dtype)] * n_lin
-    channels = fixed[0].shape[-1]
-    for ch in range(channels):
-        idx = [j for j in range(n_lin) if bases[0][j][0] == ch]
-        if not idx:
-            continue
-        G = jnp.zeros((len(idx), len(idx)), fixed[0].dtype)
-        rhs = jnp.zeros((len(idx),), fixed[0].dtype)
-        for cols, b, y, w in zip(bases, fixed, targets, weights, strict=True):
-            wc, yc = w[:, ch], y[:, ch] - b[:, ch]
-            A = jnp.stack([cols[j][1] for j in idx])  # (m, n)
-            G = G + (A * wc) @ A.T
-            rhs = rhs + (A * wc) @ yc
-        # A small symmetric system; an unseen color (zero column) gets 0, not NaN.
-        scale = jnp.maximum(jnp.max(jnp.abs(jnp.diag(G))), jnp.finfo(G.dtype).tiny)
-        sol = jnp.linalg.pinv(G / scale, rtol=1e3 * jnp.finfo(G.dtype).eps) @ (rhs / scale)
-        for j, x in zip(idx, sol, strict=True):
-            theta[j] = x
-    theta_l = jnp.stack(theta)
+        out.append((basis, b))
+    return out
+
+
+def _spd_solve(G: list[list[jax.Array]], b: list[jax.Array]) -> list[jax.Array]:
+    """Solve ``G x = b`` for a small symmetric positive definite G, written out (a
+    Cholesky factorization unrolled over K x K scalars, each an array over channels):
+    cheap to compile and to differentiate, unlike a batched LAPACK call."""
+    K = len(b)
+    L = [[None] * K for _ in range(K)]
+    for i in range(K):
+        for j in range(i + 1):
+            acc = G[i][j] - sum((L[i][m] * L[j][m] for m in range(j)), 0.0)
+            if i == j:
+                L[i][i] = jnp.sqrt(jnp.maximum(acc, jnp.finfo(acc.dtype).tiny))
+            else:
+                L[i][j] = acc / L[j][j]
+    z = []
+    for i in range(K):
+        z.append((b[i] - sum((L[i][m] * z[m] for m in range(i)), 0.0)) / L[i][i])
+    x: list[Any] = [None] * K
+    for i in reversed(range(K)):
+        x[i] = (z[i] - sum((L[m][i] * x[m] for m in range(i + 1, K)), 0.0)) / L[i][i]
+    return x
+
+
+def _separable(u_nonlinear: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:
+    """Variable projection: the closed-form colors for given nonlinear parameters, and
+    the residuals there. Color k's value in channel c multiplies basis ``B[k][:, c]``,
+    so each channel is a K x K weighted least-squares problem, solved for all channels
+    at once."""
+    nonlinear = [p for k, p in enumerate(problem.params) if k not in problem.linear]
+    theta_n = _natural(nonlinear, u_nonlinear) if nonlinear else None
+    bases = _bases(theta_n, problem)
+    K = len(problem.linear)
+    pairs = [(k, j) for k in range(K) for j in range(k, K)]
+    sums = 0.0
+    for (B, b), v in zip(bases, problem.views, strict=True):
+        w = v.sqrt_w**2
+        y = v.target - b
+        prods = [w * B[k] * B[j] for k, j in pairs] + [w * B[k] * y for k in range(K)]
+        sums = sums + jnp.sum(jnp.stack(prods), axis=1)  # (M, C): one reduction
+    gram = {pair: sums[m] for m, pair in enumerate(pairs)}
+    # A tiny ridge keeps a color without any visible effect at 0 instead of NaN.
+    top = jnp.max(jnp.stack([gram[k, k] for k in range(K)]), axis=0)
+    ridge = 1e-14 * top + jnp.finfo(top.dtype).tiny
+    G = [
+        [gram[min(k, j), max(k, j)] + (ridge if k == j else 0.0) for j in range(K)]
+        for k in range(K)
+    ]
+    theta = _spd_solve(G, [sums[len(pairs) + k] for k in range(K)])  # K arrays over C
     res = []
-    for cols, b, y, v in zip(bases, fixed, targets, problem.views, strict=True):
-        pred = b
-        for j, (ch, col) in enumerate(cols):
-            pred = pred.at[:, ch].add(theta_l[j] * col)
-        res.append((v.sqrt_w * (pred - y)).reshape(-1))
-    return jnp.concatenate(res), theta_l
+    for (B, b), v in zip(bases, problem.views, strict=True):
+        pred = b + sum(B[k] * theta[k] for k in range(K))
+        res.append((v.sqrt_w * (pred - v.target)).reshape(-1))
+    return jnp.concatenate(res), jnp.concatenate(theta)  # color k's channels, in order
 
 
 def _assemble(problem: _Problem, u_nonlinear: jax.Array, theta_l: jax.Array) -> jax.Array:
@@ -325,7 +341,35 @@ def _assemble(problem: _Problem, u_nonlinear: jax.Array, theta_l: jax.Array) -> 
 # --------------------------------------------------------------------------- solves
 
 
-def _run_solver(fn: Any, solver: Any, y0: jax.Array, problem: _Problem, max_steps: int):
+def _with_stored_jacobian(fn: Any) -> Any:
+    """``fn`` whose forward-mode derivative is computed once per linearization, as a
+    matrix: optimistix linearizes once per step and then applies the Jacobian several
+    times (trust-region checks, materializing the damped system); each application
+    is then a matrix product instead of a replay of the whole shading stage. It pays
+    for few unknowns (the separable solve's nonlinear ones); with many, the product
+    costs more than the replay."""
+
+    @jax.custom_jvp
+    def wrapped(y: jax.Array, args: Any) -> jax.Array:
+        return fn(y, args)
+
+    @wrapped.defjvp
+    def _jvp(primals: tuple, tangents: tuple) -> tuple:
+        y, args = primals
+        dy, _ = tangents
+        r, J = jax.vmap(lambda e: jax.jvp(lambda x: fn(x, args), (y,), (e,)), out_axes=(None, 1))(
+            jnp.eye(y.shape[0], dtype=y.dtype)
+        )
+        return r, J @ dy
+
+    return wrapped
+
+
+def _run_solver(
+    fn: Any, solver: Any, y0: jax.Array, problem: _Problem, max_steps: int, stored: bool = False
+):
+    if stored:
+        fn = _with_stored_jacobian(fn)
     if isinstance(solver, optx.AbstractLeastSquaresSolver):
         sol = optx.least_squares(fn, solver, y0, problem, max_steps=max_steps, throw=False)
     else:
@@ -344,52 +388,54 @@ def _is_result(result: Any, name: str) -> jax.Array:
 
 
 @eqx.filter_jit
-def _solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, separable: bool):
-    """The whole solve, compiled once per problem structure: the separable solve (if
-    asked) followed, where needed, by the plain solve; then the Jacobian at the optimum
-    in natural parameters."""
-    if separable:
-        nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
-        un0 = (
-            jnp.concatenate([split(problem.params, u0)[k] for k in nonlinear])
-            if nonlinear
-            else jnp.zeros((0,), u0.dtype)
+def _solve_separable(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
+    """The separable solve: the nonlinear parameters by ``solver``, the colors in closed
+    form. Also says whether the closed form holds at the result (colors >= 0 and the
+    clamp inactive on the pixels used: it assumes the unclamped, linear image)."""
+    nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
+    parts = split(problem.params, u0)
+    un0 = jnp.concatenate([parts[k] for k in nonlinear]) if nonlinear else u0[:0]
+    if nonlinear:
+        un, result, steps = _run_solver(
+            lambda y, p: _separable(y, p)[0], solver, un0, problem, max_steps, stored=True
         )
-        if nonlinear:
-            un, result, steps = _run_solver(
-                lambda y, p: _separable(y, p)[0], solver, un0, problem, max_steps
-            )
-        else:
-            un, result, steps = un0, optx.RESULTS.successful, jnp.array(0)
-        _, theta_l = _separable(un, problem)
-        theta = _assemble(problem, un, theta_l)
-        # Is the closed form valid here? Colors >= 0, and the clamp inactive on the
-        # pixels used (the closed form assumes the unclamped, linear image).
-        clamped = _residuals(theta, problem)
-        linear_model = _separable(un, problem)[0]
-        gap = jnp.max(jnp.abs(clamped - linear_model))
-        tol = 100 * jnp.finfo(theta.dtype).eps * (1 + jnp.max(jnp.abs(clamped)))
-        valid = (
-            (jnp.min(theta_l, initial=jnp.inf) >= 0) & (gap <= tol) & jnp.all(jnp.isfinite(theta))
-        )
-        u_start = _unconstrained(problem.params, theta)
-
-        def polish(_: Any):
-            return _run_solver(_plain_residuals, solver, u_start, problem, max_steps)
-
-        def keep(_: Any):
-            return u_start, result, steps
-
-        u, result, more = jax.lax.cond(valid, keep, polish, None)
-        steps = jnp.where(valid, steps, steps + more)
-        fell_back = jnp.logical_not(valid)
     else:
-        u, result, steps = _run_solver(_plain_residuals, solver, u0, problem, max_steps)
-        fell_back = jnp.array(False)
-    theta = _natural(problem.params, u)
-    r = _residuals(theta, problem)
-    J = jax.jacfwd(_residuals)(theta, problem)
-    return theta, result, steps, r, J, fell_back
+        un, result, steps = un0, optx.RESULTS.successful, jnp.array(0)
+    linear_res, theta_l = _separable(un, problem)
+    theta = _assemble(problem, un, theta_l)
+    clamped = _residuals(theta, problem)
+    gap = jnp.max(jnp.abs(clamped - linear_res))
+    tol = 100 * jnp.finfo(theta.dtype).eps * (1 + jnp.max(jnp.abs(clamped)))
+    valid = (jnp.min(theta_l) >= 0) & (gap <= tol) & jnp.all(jnp.isfinite(theta))
+    return theta, result, steps, valid
+
+
+@eqx.filter_jit
+def _solve_plain(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
+    u, result, steps = _run_solver(_plain_residuals, solver, u0, problem, max_steps)
+    return _natural(problem.params, u), result, steps
+
+
+@eqx.filter_jit
+def _jacobian(theta: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:
+    """Residuals and their Jacobian in natural parameters, at the optimum."""
+    return _residuals(theta, problem), jax.jacfwd(_residuals)(theta, problem)
+
+
+def _solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, separable: bool):
+    """The separable solve where it applies, finished by the plain solve where needed."""
+    fell_back = False
+    if separable:
+        theta, result, steps, valid = _solve_separable(problem, u0, solver, max_steps)
+        if not bool(valid):
+            fell_back = True
+            start = _unconstrained(problem.params, theta)
+            start = jnp.where(jnp.isfinite(start), start, u0)
+            theta, result, more = _solve_plain(problem, start, solver, max_steps)
+            steps = steps + more
+    else:
+        theta, result, steps = _solve_plain(problem, u0, solver, max_steps)
+    return jax.block_until_ready((theta, result, steps, fell_back))
 
 
 # --------------------------------------------------------------------------- public
@@ -555,14 +601,17 @@ def fit(
     )
     quantum = max(p[1] for p in prepared)
     u0 = jnp.asarray(_unconstrained(params, jnp.asarray(initial(first, params), dtype)), dtype)
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(_solve(problem, u0, solver, max_steps, use_separable))
-    t1 = time.perf_counter()
-    out = jax.block_until_ready(_solve(problem, u0, solver, max_steps, use_separable))
-    t2 = time.perf_counter()
-    seconds = t2 - t1
-    compile_seconds = max(0.0, (t1 - t0) - seconds)
-    theta, result, steps, r, J, fell_back = out
+    with _CompileClock() as clock:
+        t0 = time.perf_counter()
+        theta, result, steps, fell_back = _solve(problem, u0, solver, max_steps, use_separable)
+        seconds = time.perf_counter() - t0
+    compile_seconds = clock.seconds
+    if compile_seconds > 0:  # first call of this problem structure: time a warm run too
+        t0 = time.perf_counter()
+        theta, result, steps, fell_back = _solve(problem, u0, solver, max_steps, use_separable)
+        seconds = time.perf_counter() - t0
+        compile_seconds = max(compile_seconds, 0.0)
+    r, J = _jacobian(theta, problem)
     return _report(
         problem,
         views,
@@ -580,6 +629,34 @@ def fit(
         seconds,
         compile_seconds,
     )
+
+
+class _CompileClock:
+    """Adds up the time JAX spends tracing, lowering and compiling while it is open
+    (from JAX's monitoring events), so a fit's first call reports its solve time and
+    its compile time apart without running twice."""
+
+    _listening = False
+    _open: list[_CompileClock] = []
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+
+    @classmethod
+    def _event(cls, name: str, duration: float, **_: Any) -> None:
+        if name.startswith("/jax/core/compile/"):
+            for clock in cls._open:
+                clock.seconds += duration
+
+    def __enter__(self) -> _CompileClock:
+        if not _CompileClock._listening:
+            jax.monitoring.register_event_duration_secs_listener(_CompileClock._event)
+            _CompileClock._listening = True
+        _CompileClock._open.append(self)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        _CompileClock._open.remove(self)
 
 
 # --------------------------------------------------------------------- uncertainty
@@ -740,3 +817,32 @@ def _explain(group: list[str], scene: Scene, n_views: int) -> str:
     if len(colors) == len(group) == 2:
         return f"{group[0]} and {group[1]}: only their product is determined by these images"
     return f"{', '.join(group)}: these images do not separate them (they trade off)"
+
+
+SOLVERS = ("lm", "gn", "dogleg", "bfgs", "lbfgs", "cg", "adam")
+
+
+def make_solver(name: str, *, learning_rate: float = 1e-2) -> Any:
+    """An optimistix solver by short name: ``lm`` (the default), ``gn``, ``dogleg``,
+    ``bfgs``, ``lbfgs``, ``cg`` (nonlinear conjugate gradients) or ``adam`` (optax's
+    Adam inside ``optx.OptaxMinimiser``; give it a step cap: it may never reach tight
+    tolerances)."""
+    if name == "lm":
+        return default_solver()
+    if name == "gn":
+        return optx.GaussNewton(rtol=1e-10, atol=1e-12, linear_solver=lx.QR())
+    if name == "dogleg":
+        return optx.Dogleg(rtol=1e-10, atol=1e-12, linear_solver=lx.QR())
+    if name == "bfgs":
+        return optx.BFGS(rtol=1e-10, atol=1e-12)
+    if name == "lbfgs":
+        return optx.LBFGS(rtol=1e-10, atol=1e-12)
+    if name == "cg":
+        return optx.NonlinearCG(rtol=1e-10, atol=1e-12)
+    if name == "adam":
+        try:
+            import optax  # noqa: PLC0415
+        except ImportError:
+            raise ValueError("solver 'adam' needs optax (pip install optax)") from None
+        return optx.OptaxMinimiser(optax.adam(learning_rate), rtol=1e-10, atol=1e-12)
+    raise ValueError(f"solver must be one of {', '.join(SOLVERS)}; got {name!r}")

@@ -161,6 +161,7 @@ def lighting_terms(
         a, d, s = light_terms(
             P, n, material, light, V, specular_model=specular_model, channels=channels
         )
+        a = jnp.broadcast_to(a, (*shape, c))  # constant for a directional light without cone
         base = base + a
         ambient.append(a)
         diffuse.append(d)

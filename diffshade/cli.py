@@ -38,6 +38,9 @@ def _render(args: argparse.Namespace) -> None:
 
 def _demo(args: argparse.Namespace) -> None:
     import jax  # noqa: PLC0415
+
+    jax.config.update("jax_enable_x64", True)
+    _enable_compile_cache()
     import numpy as np  # noqa: PLC0415
 
     import diffshade as ds  # noqa: PLC0415
@@ -46,25 +49,121 @@ def _demo(args: argparse.Namespace) -> None:
     outdir = Path(args.out)
     outdir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    image = jax.block_until_ready(ds.render(scene))
+    frags = ds.fragments(scene)
+    image = np.asarray(jax.block_until_ready(ds.shade(scene, frags)))
     t1 = time.perf_counter()
-    image = np.asarray(jax.block_until_ready(ds.render(scene)))
+    image = np.asarray(jax.block_until_ready(ds.shade(scene, frags)))
     t2 = time.perf_counter()
     png, exr = outdir / "lecture_sphere.png", outdir / "lecture_sphere.exr"
     ds.write_image(png, image)
     ds.write_image(exr, image, scene=scene)
-    covered = np.asarray(ds.fragments(scene).covered).sum()
     h, w, _ = image.shape
-    print("diffshade demo: the lecture's lit sphere")
-    print("  light 0 at (1, 1, 1, 0); diffuse 0.5, specular 1, shininess 25; glOrtho(-1.5, 1.5,")
-    print(f"  -1.5, 1.5, -10, 10) in {w}x{h}; glutSolidSphere(1.0, 20, 16), smooth shading")
+    print("diffshade demo: the lecture's lit sphere, rendered and fitted back")
+    print("  glutSolidSphere(1.0, 20, 16), smooth shading; light 0 at (1, 1, 1, 0); diffuse 0.5,")
+    print(f"  specular 1, shininess 25; glOrtho(-1.5, 1.5, -1.5, 1.5, -10, 10) in {w}x{h}")
     print(
-        f"  rendered in {1e3 * (t2 - t1):.2f} ms (first call with compilation "
-        f"{t1 - t0:.2f} s); {covered} pixels covered"
+        f"  rendered: shading {1e3 * (t2 - t1):.2f} ms (first frame with rasterization and "
+        f"compilation {t1 - t0:.2f} s); {int(np.asarray(frags.covered).sum())} pixels covered"
     )
-    c = image[h // 2, w // 2]
-    print(f"  color range [{image.min():.4f}, {image.max():.4f}]; center pixel {np.round(c, 4)}")
-    print(f"  wrote {png} (8-bit) and {exr} (float, scene in the header)")
+    print(f"  wrote {png} (8-bit framebuffer values) and {exr} (float, scene in the header)")
+
+    # Fit diffuse, specular and shininess back from a perturbed start.
+    free = ("material.diffuse", "material.specular", "material.shininess")
+    start = ds.lecture_scene(
+        material=ds.Material(diffuse=(0.7, 0.35, 0.6), specular=(0.6, 0.8, 1.3), shininess=40.0)
+    )
+    result = ds.fit((start, image), free)
+    print(
+        f"  fitted {', '.join(free)} from a perturbed start: {result.status}, "
+        f"{result.steps} steps, {1e3 * result.seconds:.1f} ms (compile "
+        f"{result.compile_seconds:.2f} s), residual RMS {result.rms:.2g}"
+    )
+    print(
+        f"  {'parameter':20s} {'truth':>22s} {'start':>22s} {'recovered':>28s} {'std. error':>10s}"
+    )
+    for name in free:
+        truth = np.atleast_1d(np.asarray(_value(scene, name), float))
+        first = np.atleast_1d(np.asarray(_value(start, name), float))
+        got = np.atleast_1d(np.asarray(result.params[name], float))
+        err = np.max(np.atleast_1d(np.asarray(result.stderr[name], float)))
+        print(
+            f"  {name:20s} {_short(truth):>22s} {_short(first):>22s} {_short(got, 6):>28s} "
+            f"{err:10.1e}"
+        )
+    fitted = np.asarray(ds.shade(ds.cast(result.scene, scene.dtype), frags))
+    residual = np.clip(np.abs(fitted - image) * 1e4, 0, 1)
+    sheet = outdir / "lecture_fit.png"
+    ds.write_image(sheet, np.concatenate([image, fitted, residual], axis=1))
+    print(f"  wrote {sheet}: target | fit | |fit - target| x 10^4")
+
+
+def _value(scene, name: str):
+    from ._params import get, param  # noqa: PLC0415
+
+    return get(scene, param(scene, name))
+
+
+def _short(v, digits: int = 3) -> str:
+    return (
+        "(" + ", ".join(f"{x:.{digits}g}" for x in v) + ")" if len(v) > 1 else f"{v[0]:.{digits}g}"
+    )
+
+
+def _enable_compile_cache() -> None:
+    """JAX's persistent compilation cache, so that a second ``diffshade`` process on the
+    same problem reuses the compiled solve (every compile is cached, however short)."""
+    import os  # noqa: PLC0415
+
+    import jax  # noqa: PLC0415
+
+    default = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "diffshade"
+    cache = Path(os.environ.get("DIFFSHADE_CACHE", default / "jax"))
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return  # no writable cache: compile every time
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def _fit(args: argparse.Namespace) -> None:
+    import json  # noqa: PLC0415
+
+    import jax  # noqa: PLC0415
+
+    jax.config.update("jax_enable_x64", True)
+    _enable_compile_cache()
+    import diffshade as ds  # noqa: PLC0415
+
+    pairs = args.views
+    if len(pairs) % 2 or not pairs:
+        raise CommandError("give SCENE.json IMAGE pairs (one pair per view)")
+    views = []
+    for scene_path, image_path in zip(pairs[0::2], pairs[1::2], strict=True):
+        views.append(ds.View(ds.load_scene(scene_path), ds.read_image(image_path)))
+    solver = ds.make_solver(args.solver)
+    max_steps = args.max_steps or (5000 if args.solver == "adam" else 256)
+    if not args.json:
+        n = len(views)
+        print(
+            f"fitting {args.free} to {n} view{'s' * (n > 1)} with {args.solver} ...",
+            file=sys.stderr,
+            flush=True,
+        )
+    result = ds.fit(
+        views,
+        args.free,
+        solver,
+        noise=args.noise,
+        srgb=args.srgb,
+        separable="auto" if not args.plain else False,
+        max_steps=max_steps,
+    )
+    if args.json:
+        print(json.dumps(result.to_json()))
+    else:
+        print(result.summary())
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -77,6 +176,35 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("scene", help="scene JSON file")
     r.add_argument("-o", "--output", required=True, help="output image (.exr or .png)")
     r.set_defaults(run=_render)
+    f = sub.add_parser("fit", help="fit material and light parameters to images")
+    f.add_argument(
+        "--free",
+        required=True,
+        help="comma-separated parameters, e.g. material.diffuse,material.shininess",
+    )
+    f.add_argument(
+        "views",
+        nargs="+",
+        metavar="SCENE.json IMAGE",
+        help="one or more scene/image pairs; the first scene holds the start",
+    )
+    f.add_argument(
+        "--solver", default="lm", choices=["lm", "gn", "dogleg", "bfgs", "lbfgs", "cg", "adam"]
+    )
+    f.add_argument("--json", action="store_true", help="print one JSON object")
+    f.add_argument(
+        "--noise", type=float, default=None, help="the images' noise standard deviation, if known"
+    )
+    f.add_argument(
+        "--srgb",
+        action="store_true",
+        help="decode sRGB-encoded images (photographs) to linear values first",
+    )
+    f.add_argument(
+        "--plain", action="store_true", help="solve all parameters together (no closed-form colors)"
+    )
+    f.add_argument("--max-steps", type=int, default=None)
+    f.set_defaults(run=_fit)
     d = sub.add_parser("demo", help="render the lecture's sphere (no arguments needed)")
     d.add_argument("--out", default=".", help="folder for the images (default: here)")
     d.set_defaults(run=_demo)
