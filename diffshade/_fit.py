@@ -803,9 +803,13 @@ def _explain(group: list[str], scene: Scene, n_views: int) -> str:
         )
     if att and len(att) == len(group):
         light = att[0].split(".")[0]
-        where = "a single light distance" if n_views == 1 else "these light distances"
+        where = (
+            "a single light distance determines"
+            if n_views == 1
+            else ("these light distances determine")
+        )
         return (
-            f"{light} attenuation: {where} determine only a combination of "
+            f"{light} attenuation: {where} only a combination of "
             f"{', '.join(g.split('.')[1] for g in att)}; hold one fixed (usually "
             "constant_attenuation = 1) or add views with the light at other distances"
         )

@@ -1,0 +1,359 @@
+"""Inverse shading: recovery, uncertainty, identifiability, failures, the command line."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import optax
+import optimistix as optx
+import pytest
+from jax.test_util import check_grads
+
+import diffshade as ds
+from diffshade import _fit
+
+FREE = "material.diffuse,material.specular,material.shininess"
+V = ds.Viewport(80, 80)
+TRUTH = np.array([0.5, 0.5, 0.5, 1.0, 1.0, 1.0, 25.0])  # the lecture's material
+
+
+def lecture(material=None, **kw):
+    kw.setdefault("geometry", ds.Sphere())
+    kw.setdefault("viewport", V)
+    if material is not None:
+        kw["material"] = material
+    return ds.lecture_scene(**kw)
+
+
+def start_from(factors, **kw):
+    f = np.asarray(factors)
+    return lecture(
+        ds.Material(
+            diffuse=TRUTH[:3] * f[:3], specular=TRUTH[3:6] * f[3:6], shininess=TRUTH[6] * f[6]
+        ),
+        **kw,
+    )
+
+
+def rel_error(result, truth=TRUTH):
+    return float(np.max(np.abs(result.values / truth - 1)))
+
+
+STARTS = [
+    [2.0, 0.5, 1.5, 0.5, 2.0, 0.6, 2.0],
+    [0.5, 2.0, 0.7, 1.8, 0.5, 1.4, 0.5],
+    [1.3, 1.3, 1.3, 0.7, 0.7, 0.7, 1.6],
+    [0.6, 1.9, 1.0, 1.0, 0.55, 2.0, 0.6],
+]
+SOLVERS = {
+    "lm": ds.make_solver("lm"),
+    "gn": ds.make_solver("gn"),
+    "dogleg": ds.make_solver("dogleg"),
+    "bfgs": ds.make_solver("bfgs"),
+}
+
+
+@pytest.fixture(scope="module")
+def target():
+    return np.asarray(ds.render(lecture()))
+
+
+@pytest.mark.parametrize("name", list(SOLVERS))
+@pytest.mark.parametrize("separable", ["auto", False])
+def test_recovers_the_lecture_material(name, separable, target):
+    """Noise-free, float64, analytic sphere: relative error <= 1e-6 from starts up to a
+    factor 2 away, for each solver, separable (the default) and plain."""
+    for factors in STARTS:
+        r = ds.fit((start_from(factors), target), FREE, SOLVERS[name], separable=separable)
+        assert r.status == "successful", (name, factors, r.status)
+        assert rel_error(r) <= 1e-6, (name, factors, r.values)
+        assert r.undetermined == []
+        assert np.all(np.isfinite(r.errors)) and np.all(r.errors < 1e-6)
+
+
+def test_free_as_a_function_matches_names(target):
+    s = start_from(STARTS[0])
+    a = ds.fit((s, target), FREE)
+    b = ds.fit(
+        (s, target), lambda t: (t.material.diffuse, t.material.specular, t.material.shininess)
+    )
+    assert a.params.keys() == b.params.keys()
+    np.testing.assert_allclose(a.values, b.values)
+    assert a.scene.material.shininess == pytest.approx(25.0)
+
+
+@pytest.fixture(scope="module")
+def glut_target():
+    s = lecture(geometry=ds.GlutSphere(1.0, 20, 16), viewport=ds.Viewport(128, 128))
+    return s, np.asarray(ds.render(s))
+
+
+def test_recovers_from_a_smooth_shaded_glut_sphere(glut_target):
+    s, img = glut_target
+    for factors in STARTS[:2]:
+        start = ds.lecture_scene(
+            geometry=s.geometry,
+            viewport=s.viewport,
+            material=ds.Material(
+                diffuse=TRUTH[:3] * factors[:3],
+                specular=TRUTH[3:6] * factors[3:6],
+                shininess=TRUTH[6] * factors[6],
+            ),
+        )
+        r = ds.fit((start, img), FREE)
+        assert r.status == "successful" and rel_error(r) <= 1e-6, r.values
+
+
+def test_recovers_from_an_8bit_png(glut_target, tmp_path):
+    """The 8-bit image bounds the error by its quantization (measured here: relative error
+    1.9e-3 for the shininess, 1e-4 for the diffuse)."""
+    s, img = glut_target
+    ds.write_image(tmp_path / "t.png", img)
+    png = ds.read_image(tmp_path / "t.png")
+    start = ds.lecture_scene(
+        geometry=s.geometry,
+        viewport=s.viewport,
+        material=ds.Material(diffuse=0.7, specular=0.6, shininess=40.0),
+    )
+    r = ds.fit((start, png), FREE)
+    assert r.status == "successful"
+    assert rel_error(r) <= 5e-3, r.values
+    # The residuals are the quantization error (1/255 steps, RMS 1/255/sqrt(12)).
+    assert r.noise == pytest.approx(1 / 255 / np.sqrt(12), rel=0.5)
+
+
+def att_scene(z, kl, kq):
+    return ds.Scene(
+        viewport=ds.Viewport(64, 64),
+        geometry=ds.Sphere(),
+        material=ds.Material(diffuse=(0.6, 0.5, 0.4), specular=(0.5, 0.5, 0.5), shininess=20.0),
+        lights=[
+            ds.Light(position=(0.5, 0.5, z, 1.0), linear_attenuation=kl, quadratic_attenuation=kq)
+        ],
+    )
+
+
+ATT = "lights[0].linear_attenuation,lights[0].quadratic_attenuation"
+
+
+def test_attenuation_from_several_distances():
+    views = [
+        (att_scene(z, 0.05, 0.2), np.asarray(ds.render(att_scene(z, 0.2, 0.05))))
+        for z in (2.0, 4.0, 8.0)
+    ]
+    r = ds.fit(views, ATT)
+    assert r.status == "successful"
+    assert r.params[ATT.split(",")[0]] == pytest.approx(0.2, rel=1e-4)
+    assert r.params[ATT.split(",")[1]] == pytest.approx(0.05, rel=1e-4)
+    assert r.undetermined == []
+
+
+def test_attenuation_from_one_image_is_not_a_confident_wrong_number():
+    img = np.asarray(ds.render(att_scene(3.0, 0.2, 0.05)))
+    truth = np.array([0.2, 0.05])
+    r = ds.fit((att_scene(3.0, 0.05, 0.2), img), ATT)
+    # Noise-free, the single image still pins them: the answer is right, within its error.
+    determined = np.isfinite(r.errors)
+    assert np.all(np.abs(r.values - truth)[determined] <= 3 * r.errors[determined] + 1e-6)
+    # With noise, a single distance determines only a combination: said so, no numbers.
+    rng = np.random.default_rng(0)
+    noisy = img + rng.normal(0, 0.01, img.shape)
+    r = ds.fit((att_scene(3.0, 0.05, 0.2), noisy), ATT)
+    assert r.undetermined == [ATT.split(",")] or np.all(r.errors >= 0.2 * truth)
+    if r.undetermined:
+        assert "single light distance" in r.report[0]
+        assert np.all(np.isinf(r.errors))
+
+
+def test_product_ambiguity_is_named(target):
+    r = ds.fit((lecture(), target), "material.diffuse,lights[0].diffuse,material.shininess")
+    assert ["material.diffuse", "lights[0].diffuse"] in r.undetermined
+    assert any("only their product is determined" in line for line in r.report)
+    assert np.all(np.isinf(r.stderr["material.diffuse"]))
+    assert r.params["material.shininess"] == pytest.approx(25.0, rel=1e-6)
+    assert np.isfinite(r.stderr["material.shininess"])
+
+
+def test_calibration_of_standard_errors():
+    """Gaussian noise sigma 0.01 (unclipped), 200 draws: the nominal 95% intervals
+    contain the truth between 90% and 99% of the time for each parameter."""
+    truth_scene = ds.Scene(
+        viewport=ds.Viewport(48, 48),
+        geometry=ds.Sphere(),
+        lights=[ds.Light(position=(1, 1, 1, 0))],
+        material=ds.Material(diffuse=(0.5, 0.4, 0.3), specular=(0.3, 0.3, 0.3), shininess=25.0),
+    )
+    truth = np.array([0.5, 0.4, 0.3, 0.3, 0.3, 0.3, 25.0])
+    clean = np.asarray(ds.render(truth_scene))
+    rng = np.random.default_rng(2024)
+    inside = []
+    for _ in range(200):
+        r = ds.fit((truth_scene, clean + rng.normal(0, 0.01, clean.shape)), FREE)
+        assert r.status == "successful"
+        inside.append(np.abs(r.values - truth) <= 1.96 * r.errors)
+    coverage = np.mean(inside, axis=0)
+    assert np.all(coverage >= 0.90) and np.all(coverage <= 0.99), coverage
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["shininess 1e4", "shininess 0.01", "diffuse 0", "light behind", "all saturated", "nan"],
+)
+def test_pathological_starts_end_with_a_status_and_finite_numbers(case, target):
+    m = dict(diffuse=(0.5, 0.5, 0.5), specular=(1, 1, 1), shininess=25.0)
+    image = target
+    light = ds.Light(position=(1, 1, 1, 0))
+    if case == "shininess 1e4":
+        m["shininess"] = 1e4
+    elif case == "shininess 0.01":
+        m["shininess"] = 0.01
+    elif case == "diffuse 0":
+        m["diffuse"] = (0.0, 0.0, 0.0)
+    elif case == "light behind":
+        light = ds.Light(position=(0, 0, -1, 0))
+        image = np.asarray(ds.render(lecture(lights=[light])))
+    elif case == "all saturated":
+        image = np.ones_like(target)
+    else:
+        image = target.copy()
+        image[:40] = np.nan
+    r = ds.fit((lecture(ds.Material(**m), lights=[light]), image), FREE)
+    assert r.status in _fit.STATUS_NAMES
+    assert np.all(np.isfinite(r.values)) and not np.any(np.isnan(r.errors))
+    assert np.isfinite(r.rms) or r.residuals == 0
+    if case in ("light behind", "all saturated"):
+        assert r.undetermined  # nothing lit / nothing informative: said so
+    if case in ("diffuse 0", "nan"):
+        assert rel_error(r) <= 1e-6
+    if case == "shininess 1e4":  # the highlight is too small to see: stuck, and says so
+        assert rel_error(r) <= 1e-6 or "material.shininess" in sum(r.undetermined, [])
+
+
+@pytest.mark.parametrize(
+    "solver",
+    [
+        optx.IndirectLevenbergMarquardt(rtol=1e-10, atol=1e-12),
+        optx.LBFGS(rtol=1e-10, atol=1e-12),
+        optx.NonlinearCG(rtol=1e-10, atol=1e-12),
+        optx.OptaxMinimiser(optax.adam(1e-2), rtol=1e-10, atol=1e-12),
+    ],
+    ids=["indirect-lm", "lbfgs", "nonlinear-cg", "adam"],
+)
+def test_other_optimistix_solvers_work(solver, target):
+    r = ds.fit((start_from(STARTS[2]), target), FREE, solver, max_steps=3000)
+    assert r.status in ("successful", "nonlinear_max_steps_reached")
+    assert np.all(np.isfinite(r.values))
+    assert rel_error(r) < 0.05  # Adam may stop at its step cap before tight tolerances
+
+
+def test_residual_gradients_in_unconstrained_space(target):
+    """check_grads of the residual function (plain and separable) with respect to the
+    unconstrained parameters, forward and reverse mode, float64."""
+    params = _fit.resolve(lecture(), FREE)
+    view, _ = _fit._prepare_view(0, ds.View(lecture(), target), jnp.float64, True, False)
+    plain = _fit._Problem(views=(view,), params=params, linear=())
+    sep = _fit._Problem(views=(view,), params=params, linear=(0, 1))
+    u = _fit._unconstrained(params, jnp.asarray(TRUTH * np.array(STARTS[2])))
+    check_grads(
+        lambda x: _fit._plain_residuals(x, plain),
+        (u,),
+        order=1,
+        modes=("fwd", "rev"),
+        eps=1e-6,
+        atol=1e-5,
+        rtol=1e-5,
+    )
+    check_grads(
+        lambda x: _fit._separable(x, sep)[0],
+        (u[6:],),
+        order=1,
+        modes=("fwd", "rev"),
+        eps=1e-6,
+        atol=1e-5,
+        rtol=1e-5,
+    )
+
+
+def test_weights_and_srgb(target):
+    w = np.ones(target.shape[:2])
+    w[:, :40] = 0.0  # only the right half counts
+    r = ds.fit(ds.View(start_from(STARTS[1]), target, w), FREE)
+    assert rel_error(r) <= 1e-6 and r.residuals < 3 * 80 * 40
+    encoded = np.where(
+        target <= 0.0031308, 12.92 * target, 1.055 * np.clip(target, 0, None) ** (1 / 2.4) - 0.055
+    )
+    np.testing.assert_allclose(ds.srgb_to_linear(encoded), target, atol=1e-12)
+    r = ds.fit((start_from(STARTS[1]), encoded), FREE, srgb=True)
+    assert rel_error(r) <= 1e-6
+
+
+def test_bad_fit_input(target):
+    s = lecture()
+    with pytest.raises(ValueError, match=r"free parameter 'material.shinyness' is not one of"):
+        ds.fit((s, target), "material.shinyness")
+    with pytest.raises(ValueError, match=r"views\[0\].image: expected shape \(80, 80, 3\)"):
+        ds.fit((s, target[:10]), FREE)
+    with pytest.raises(ValueError, match="solver must be an optimistix"):
+        ds.fit((s, target), FREE, solver="lm")
+    with pytest.raises(ValueError, match="separable=True"):
+        ds.fit((s, target), "material.diffuse,lights[0].diffuse", separable=True)
+    with pytest.raises(ValueError, match="views"):
+        ds.fit([], FREE)
+
+
+def run_cli(*args, cwd, env=None):
+    return subprocess.run(
+        [sys.executable, "-m", "diffshade", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+
+
+def test_fit_command(tmp_path, target):
+    truth = lecture()
+    ds.write_image(tmp_path / "t.exr", target, scene=truth)
+    d = ds.scene_to_dict(start_from(STARTS[0]))
+    (tmp_path / "start.json").write_text(json.dumps(d))
+    import os
+
+    env = dict(os.environ, DIFFSHADE_CACHE=str(tmp_path / "cache"))
+    r = run_cli("fit", "--free", FREE, "start.json", "t.exr", "--json", cwd=tmp_path, env=env)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert set(out) >= {
+        "params",
+        "stderr",
+        "status",
+        "converged",
+        "steps",
+        "rms",
+        "seconds",
+        "compile_seconds",
+        "undetermined",
+    }
+    assert out["status"] == "successful" and out["converged"] is True
+    np.testing.assert_allclose(out["params"]["material.diffuse"], 0.5, rtol=1e-5)  # float32 EXR
+    assert out["params"]["material.shininess"] == pytest.approx(25.0, rel=1e-4)
+    assert isinstance(out["params"]["material.shininess"], float)
+    # A second process reuses the compiled solve from JAX's persistent cache.
+    again = json.loads(
+        run_cli(
+            "fit", "--free", FREE, "start.json", "t.exr", "--json", cwd=tmp_path, env=env
+        ).stdout
+    )
+    assert any((tmp_path / "cache").iterdir())
+    assert again["compile_seconds"] < out["compile_seconds"]
+    table = run_cli(
+        "fit", "--free", FREE, "start.json", "t.exr", "--solver", "gn", cwd=tmp_path, env=env
+    )
+    assert table.returncode == 0 and "material.shininess" in table.stdout
+    assert "status successful" in table.stdout and "fitting" in table.stderr
+    bad = run_cli("fit", "--free", "material.colour", "start.json", "t.exr", cwd=tmp_path)
+    assert bad.returncode == 2 and "is not one of" in bad.stderr and "Traceback" not in bad.stderr
