@@ -1,0 +1,281 @@
+"""How fast is a diffshade fit, against what a user would write by hand?
+
+Question: from the same start on the same 128x128 target (analytic sphere, light 0 at
+(1, 1, 1, 0), 7 free parameters: diffuse RGB, specular RGB, shininess), how long until
+the parameters are within a relative error of 1e-6, after compilation? Compared:
+diffshade's default fit (``ds.fit``: Levenberg-Marquardt with closed-form colors), the
+plain solve, ``scipy.optimize.least_squares`` (methods "lm" and "trf") with
+finite-difference Jacobians on a NumPy renderer of the same scene written on component
+arrays, and Adam (optax, at most 5000 steps, jitted), to the same error or to the best
+error Adam reaches within its cap. Also: compile times, and a second ``diffshade fit``
+process on the same problem reusing compiled code from JAX's persistent cache.
+
+Run: ``python experiments/bench_fit.py [--size 128] [--repeat 15] [--out FILE.json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+TRUTH = np.array([0.6, 0.4, 0.3, 0.8, 0.7, 0.9, 25.0])
+FACTORS = np.array([1.5, 0.7, 1.8, 0.6, 1.4, 1.3, 1.7])
+FREE = "material.diffuse,material.specular,material.shininess"
+
+
+def scene(ds, values, size):
+    m = ds.Material(diffuse=values[:3], specular=values[3:6], shininess=float(values[6]))
+    return ds.lecture_scene(geometry=ds.Sphere(), viewport=ds.Viewport(size, size), material=m)
+
+
+class NumpyModel:
+    """The same image on component arrays: geometry once, then the lighting equation per
+    parameter vector (clamped, saturated target pixels left out, as diffshade does)."""
+
+    def __init__(self, size: int, target: np.ndarray):
+        x = -1.5 + 3 * (np.arange(size) + 0.5) / size
+        X, Y = np.meshgrid(x, -x)
+        cov = X**2 + Y**2 <= 1
+        nx, ny = X[cov], Y[cov]
+        nz = np.sqrt(1 - nx**2 - ny**2)
+        L = np.ones(3) / np.sqrt(3)
+        H = (L + [0, 0, 1]) / np.linalg.norm(L + [0, 0, 1])
+        self.ndl = np.maximum(nx * L[0] + ny * L[1] + nz * L[2], 0)
+        self.ndh = np.maximum(nx * H[0] + ny * H[1] + nz * H[2], 0)
+        self.lit = self.ndl > 0
+        self.y = target[cov]
+        self.keep = self.y < 1.0 - 1e-7
+
+    def residuals(self, p: np.ndarray) -> np.ndarray:
+        spec = np.where(self.lit, self.ndh ** p[6], 0.0)
+        color = 0.04 + self.ndl[:, None] * p[None, :3] + spec[:, None] * p[None, 3:6]
+        return (np.clip(color, 0, 1) - self.y)[self.keep]
+
+
+def time_to(f, repeat: int) -> float:
+    f()
+    ts = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        f()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def bench_diffshade(ds, target, size, repeat):
+    start = scene(ds, TRUTH * FACTORS, size)
+    out = {}
+    for label, kw in (
+        ("diffshade default fit", {}),
+        ("diffshade plain solve", {"separable": False}),
+    ):
+        first = ds.fit((start, target), FREE, **kw)
+        r = None
+
+        def run(kw=kw):
+            nonlocal r
+            r = ds.fit((start, target), FREE, **kw)
+
+        wall = time_to(run, repeat)
+        err = float(np.max(np.abs(r.values / TRUTH - 1)))
+        out[label] = {
+            "seconds": float(np.median([r.seconds])),
+            "solve_seconds_first": first.seconds,
+            "compile_seconds": first.compile_seconds,
+            "call_seconds": wall,
+            "steps": r.steps,
+            "error": err,
+            "method": r.method,
+        }
+        # `seconds` of one call is noisy: take the median over repeated calls.
+        secs = []
+        for _ in range(repeat):
+            secs.append(ds.fit((start, target), FREE, **kw).seconds)
+        out[label]["seconds"] = float(np.median(secs))
+    return out
+
+
+def bench_scipy(target, size, repeat):
+    import scipy.optimize as so  # noqa: PLC0415
+
+    model = NumpyModel(size, target)
+    p0 = TRUTH * FACTORS
+    out = {}
+    for method in ("lm", "trf"):
+        res = {}
+
+        def run(method=method, res=res):
+            res["r"] = so.least_squares(
+                model.residuals, p0, method=method, xtol=1e-12, ftol=1e-12, gtol=1e-12
+            )
+
+        secs = time_to(run, max(3, repeat // 3))
+        r = res["r"]
+        out[f"scipy least_squares {method} (finite differences)"] = {
+            "seconds": secs,
+            "steps": int(r.nfev),
+            "error": float(np.max(np.abs(r.x / TRUTH - 1))),
+        }
+    return out
+
+
+def bench_adam(ds, target, size, cap=5000, lr=1e-2):
+    import equinox as eqx  # noqa: PLC0415
+    import jax  # noqa: PLC0415
+    import jax.numpy as jnp  # noqa: PLC0415
+    import optax  # noqa: PLC0415
+
+    from diffshade._render import shade_samples  # noqa: PLC0415
+
+    base = scene(ds, TRUTH * FACTORS, size)
+    frags = ds.fragments(base).compact()
+    y = jnp.asarray(target.reshape(-1, 3)[np.asarray(frags.pixels)])
+    w = (y < 1 - 1e-7).astype(y.dtype)
+
+    def loss(u):
+        p = jnp.exp(u)
+        s = eqx.tree_at(
+            lambda t: (t.material.diffuse, t.material.specular, t.material.shininess),
+            base,
+            (
+                base.material.diffuse.at[:3].set(p[:3]),
+                base.material.specular.at[:3].set(p[3:6]),
+                p[6],
+            ),
+        )
+        c, _ = shade_samples(s, frags)
+        return 0.5 * jnp.sum(w * (c - y) ** 2)
+
+    opt = optax.adam(lr)
+    truth = jnp.asarray(TRUTH)
+
+    @jax.jit
+    def run(u0):
+        def step(carry, _):
+            u, st = carry
+            g = jax.grad(loss)(u)
+            upd, st = opt.update(g, st)
+            u = optax.apply_updates(u, upd)
+            return (u, st), jnp.max(jnp.abs(jnp.exp(u) / truth - 1))
+
+        (_, _), errs = jax.lax.scan(step, (u0, opt.init(u0)), None, length=cap)
+        return errs
+
+    u0 = jnp.log(jnp.asarray(TRUTH * FACTORS))
+    t = time.perf_counter()
+    jax.block_until_ready(run(u0))
+    compile_s = time.perf_counter() - t
+    t = time.perf_counter()
+    errs = np.asarray(jax.block_until_ready(run(u0)))
+    total = time.perf_counter() - t
+    hit = np.flatnonzero(errs <= 1e-6)
+    steps = int(hit[0]) + 1 if len(hit) else cap
+    return {
+        "Adam (optax, lr 1e-2, <= 5000 steps)": {
+            "seconds": total * steps / cap,
+            "steps": steps,
+            "error": float(errs[steps - 1]),
+            "best_error": float(errs.min()),
+            "reached_1e-6": bool(len(hit)),
+            "compile_seconds": compile_s,
+        }
+    }
+
+
+def bench_cache(ds, target, size):
+    """Two `diffshade fit` processes on one problem, with a fresh persistent cache."""
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        truth = scene(ds, TRUTH, size)
+        ds.write_image(tmp / "t.exr", target, scene=truth)
+        ds.save_scene(scene(ds, TRUTH * FACTORS, size), tmp / "start.json")
+        env = dict(os.environ, DIFFSHADE_CACHE=str(tmp / "cache"))
+        runs = []
+        for _ in range(2):
+            t = time.perf_counter()
+            r = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "diffshade",
+                    "fit",
+                    "--free",
+                    FREE,
+                    "start.json",
+                    "t.exr",
+                    "--json",
+                ],
+                cwd=tmp,
+                env=env,
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            out = json.loads(r.stdout)
+            runs.append(
+                {
+                    "process_seconds": time.perf_counter() - t,
+                    "compile_seconds": out["compile_seconds"],
+                }
+            )
+        return runs
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--size", type=int, default=128)
+    p.add_argument("--repeat", type=int, default=15)
+    p.add_argument("--out", type=Path, default=None)
+    args = p.parse_args()
+
+    import jax  # noqa: PLC0415
+
+    import diffshade as ds  # noqa: PLC0415
+
+    ds.set_cpu_flags()
+    jax.config.update("jax_enable_x64", True)
+    target = np.asarray(ds.render(scene(ds, TRUTH, args.size)))
+    results = {}
+    results.update(bench_diffshade(ds, target, args.size, args.repeat))
+    results.update(bench_scipy(target, args.size, args.repeat))
+    results.update(bench_adam(ds, target, args.size))
+    cache = bench_cache(ds, target, args.size)
+    default = results["diffshade default fit"]
+    print(
+        f"fit benchmark: {args.size}x{args.size} analytic sphere, 7 free parameters, "
+        "float64, time to relative error 1e-6 after compilation (medians)"
+    )
+    for label, r in results.items():
+        ratio = r["seconds"] / default["seconds"]
+        extra = f", compile {r['compile_seconds']:.2f} s" if "compile_seconds" in r else ""
+        note = ""
+        if "reached_1e-6" in r and not r["reached_1e-6"]:
+            note = f" (did not reach 1e-6 in 5000 steps; best {r['best_error']:.1e})"
+        print(
+            f"  {label:44s} {1e3 * r['seconds']:9.2f} ms  {ratio:7.1f}x  error "
+            f"{r['error']:.1e}  steps {r['steps']}{extra}{note}"
+        )
+    print(
+        "  persistent compilation cache, two `diffshade fit` processes: compile "
+        f"{cache[0]['compile_seconds']:.2f} s then {cache[1]['compile_seconds']:.2f} s "
+        f"(process {cache[0]['process_seconds']:.1f} s then {cache[1]['process_seconds']:.1f} s)"
+    )
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(
+            json.dumps({"size": args.size, "results": results, "cache": cache}, indent=2)
+        )
+
+
+if __name__ == "__main__":
+    main()
