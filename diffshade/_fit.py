@@ -669,6 +669,58 @@ def _status_name(result: Any) -> str:
     return "unknown"
 
 
+def uncertainty(
+    params: Sequence[Param],
+    s: np.ndarray,
+    Vt: np.ndarray,
+    scale: np.ndarray,
+    sigma: float,
+    sigma_id: float,
+    tolerance: float,
+    target_eps: float,
+) -> dict:
+    """Standard errors, correlations and undetermined groups from the singular values
+    ``s`` and right singular vectors ``Vt`` of the Jacobian with columns scaled by
+    ``scale`` (the parameters' sizes). A direction is undetermined when it is
+    numerically singular, or when ``sigma_id / s > tolerance`` (its relative standard
+    error exceeds the tolerance at the identification noise level); its parameters get
+    an infinite standard error."""
+    p = len(s)
+    smax = float(s[0]) if p else 0.0
+    eps = np.finfo(np.float64).eps
+    singular = s <= smax * max(1e3 * eps, 10 * target_eps) if smax > 0 else np.ones(p, bool)
+    uncertain = sigma_id / np.maximum(s, 1e-300) > tolerance
+    bad = singular | uncertain
+    inv = np.zeros(p)
+    inv[~bad] = 1 / s[~bad] ** 2
+    cov = ((Vt.T * inv) @ Vt) * np.outer(scale, scale) * sigma**2
+    err = np.sqrt(np.maximum(np.diag(cov), 0))
+    owners = [q.name for q in params for _ in q.components]
+    groups: list[set[str]] = []
+    for k in np.flatnonzero(bad):
+        v = np.abs(Vt[k])
+        picked = np.flatnonzero(v >= 0.2 * v.max())
+        err[picked] = np.inf
+        members = {owners[j] for j in picked}
+        for g in [g for g in groups if g & members]:
+            members |= g
+            groups.remove(g)
+        groups.append(members)
+    order = {q.name: i for i, q in enumerate(params)}
+    d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    corr = cov / np.outer(d, d)
+    corr[~np.isfinite(corr)] = 0.0
+    np.fill_diagonal(corr, 1.0)
+    return {
+        "errors": err,
+        "covariance": cov,
+        "correlation": corr,
+        "undetermined": [sorted(g, key=order.__getitem__) for g in groups],
+        "rank": int(np.sum(~singular)),
+        "condition_number": float(smax / s[-1]) if p and s[-1] > 0 else float("inf"),
+    }
+
+
 def _report(
     problem: _Problem,
     views: list[View],
@@ -712,40 +764,18 @@ def _report(
         Vt = np.eye(p)
     else:
         _, s, Vt = np.linalg.svd(Js, full_matrices=False)
-    smax = float(s[0]) if p else 0.0
-    eps = np.finfo(np.float64 if theta.dtype == np.float64 else np.float32).eps
-    dtype_eps = float(np.finfo(np.asarray(problem.views[0].target).dtype).eps)
-    singular = s <= smax * max(1e3 * eps, 10 * dtype_eps) if smax > 0 else np.ones(p, bool)
-    uncertain = sigma_id / np.maximum(s, 1e-300) > tolerance
-    bad = singular | uncertain
-    rank = int(np.sum(~singular))
-    cond = float(smax / s[-1]) if p and s[-1] > 0 else float("inf")
-    # Covariance in natural units from the well-determined directions.
-    inv = np.zeros(p)
-    inv[~bad] = 1 / s[~bad] ** 2
-    cov_s = (Vt.T * inv) @ Vt
-    cov = cov_s * np.outer(scale, scale) * sigma**2
-    err = np.sqrt(np.maximum(np.diag(cov), 0))
+    target_eps = float(np.finfo(np.asarray(problem.views[0].target).dtype).eps)
+    u = uncertainty(params, s, Vt, scale, sigma, sigma_id, tolerance, target_eps)
+    err, cov, corr, undetermined = u["errors"], u["covariance"], u["correlation"], u["undetermined"]
+    rank, cond = u["rank"], u["condition_number"]
     comp_names = [c for q in params for c in q.components]
-    owners = [q.name for q in params for _ in q.components]
-    groups: list[set[str]] = []
-    for k in np.flatnonzero(bad):
-        v = np.abs(Vt[k])
-        members = {owners[j] for j in np.flatnonzero(v >= 0.2 * v.max())}
-        for j in np.flatnonzero(v >= 0.2 * v.max()):
-            err[j] = np.inf
-        merged = [g for g in groups if g & members]
-        for g in merged:
-            members |= g
-            groups.remove(g)
-        groups.append(members)
-    order = {q.name: i for i, q in enumerate(params)}
-    undetermined = [sorted(g, key=order.__getitem__) for g in groups]
-    d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
-    corr = cov / np.outer(d, d)
-    corr[~np.isfinite(corr)] = 0.0
-    np.fill_diagonal(corr, 1.0)
     report = [_explain(g, views[0].scene, len(views)) for g in undetermined]
+    if n == 0:
+        report.insert(
+            0,
+            "no pixel carries information: every covered pixel is saturated, "
+            "masked or not finite in the targets",
+        )
     if fell_back:
         report.append(
             "the closed-form colors did not hold here (the clamp is active on pixels used, or "
