@@ -8,6 +8,8 @@ One flat namespace: scene classes (:class:`Scene`, :class:`Material`,
 
 from importlib.metadata import PackageNotFoundError, version
 
+from ._batch import BatchResult as BatchResult
+from ._batch import fit_batch as fit_batch
 from ._fit import FitResult as FitResult
 from ._fit import View as View
 from ._fit import default_solver as default_solver

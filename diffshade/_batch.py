@@ -1,0 +1,482 @@
+"""Many fits at once: vmapped, sharded over devices (and hosts), with multi-start.
+
+``fit_batch`` fits B items of one problem structure (the same views, free parameters
+and geometry; per-item targets, starts and fixed values) as one vmapped solve, with
+the batch axis sharded across a ``jax.sharding.Mesh`` (all devices by default; after
+``jax.distributed.initialize()`` the same code spans hosts).
+
+Items that end early under ``vmap`` would wait for the slowest one, since a vmapped
+``while_loop`` runs until every item is done. Here the solve runs in rounds of at most
+``round_steps`` steps; after each round the finished items leave the batch, and the
+rest (compacted, padded to a power of two so that few shapes are compiled) restart from
+where they stopped. Items whose closed-form colors do not hold (see ``_fit``) are
+finished together by the plain solve, again only those. One failing item never
+affects the others: each has its own status, and no NaN crosses items.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from ._fit import (
+    STATUS_NAMES,
+    View,
+    _assemble,
+    _CompileClock,
+    _natural,
+    _plain_residuals,
+    _prepare_view,
+    _Problem,
+    _residuals,
+    _run_solver,
+    _separable,
+    _unconstrained,
+    default_solver,
+    uncertainty,
+)
+from ._params import Param, bilinear_pairs, initial, param, put, resolve, split
+from ._scene import Scene
+
+
+@dataclasses.dataclass
+class BatchResult:
+    """Per-item results of :func:`fit_batch`, in item order.
+
+    ``values`` and ``errors`` are ``(B, p)`` over ``components``; ``status`` the
+    optimistix result name per item; ``start`` which of the starts won per item.
+    ``items[i]`` is item i as a dict with the fields of ``diffshade fit --json``.
+    """
+
+    components: list[str]
+    values: np.ndarray
+    errors: np.ndarray
+    status: list[str]
+    steps: np.ndarray
+    rms: np.ndarray
+    start: np.ndarray
+    undetermined: list[list[list[str]]]
+    items: list[dict]
+    seconds: float
+    compile_seconds: float
+    devices: int
+    rounds: int
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> dict:
+        return self.items[i]
+
+
+def _put_values(scene: Scene, names: Sequence[Param], values: Sequence[jax.Array]) -> Scene:
+    for p, v in zip(names, values, strict=True):
+        scene = put(scene, p, v)
+    return scene
+
+
+class _Batch(eqx.Module):
+    """The problem shared by all items; per-item arrays (targets, weights and override
+    values, with a leading batch axis) travel separately, as ``arrays``."""
+
+    problem: _Problem  # templates: the views with item 0's targets and weights
+    fixed_params: tuple[tuple[Param, ...], ...] = eqx.field(static=True)  # overrides per view
+
+
+def _item_problem(batch: _Batch, arrays: tuple) -> _Problem:
+    """One item's problem: the templates with its targets, weights and override values."""
+    targets, sqrt_w, fixed = arrays
+    views = []
+    for i, v in enumerate(batch.problem.views):
+        scene = _put_values(v.scene, batch.fixed_params[i], fixed[i])
+        views.append(
+            eqx.tree_at(lambda t: (t.scene, t.target, t.sqrt_w), v, (scene, targets[i], sqrt_w[i]))
+        )
+    return eqx.tree_at(lambda p: p.views, batch.problem, tuple(views))
+
+
+def _one(
+    batch: _Batch,
+    arrays: tuple,
+    u0: jax.Array,
+    solver: Any,
+    max_steps: int,
+    separable: bool,
+    plain: bool,
+):
+    """One item's solve (vmapped by the caller)."""
+    problem = _item_problem(batch, arrays)
+    if separable and not plain:
+        nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
+        parts = split(problem.params, u0)
+        un0 = jnp.concatenate([parts[k] for k in nonlinear]) if nonlinear else u0[:0]
+        if nonlinear:
+            un, result, steps = _run_solver(
+                lambda y, p: _separable(y, p)[0], solver, un0, problem, max_steps
+            )
+        else:
+            un, result, steps = un0, optx.RESULTS.successful, jnp.array(0)
+        linear_res, theta_l = _separable(un, problem)
+        theta = _assemble(problem, un, theta_l)
+        clamped = _residuals(theta, problem)
+        gap = jnp.max(jnp.abs(clamped - linear_res))
+        tol = 100 * jnp.finfo(theta.dtype).eps * (1 + jnp.max(jnp.abs(clamped)))
+        valid = (jnp.min(theta_l) >= 0) & (gap <= tol)
+    else:
+        u, result, steps = _run_solver(_plain_residuals, solver, u0, problem, max_steps)
+        theta = _natural(problem.params, u)
+        valid = jnp.array(True)
+    finite = jnp.all(jnp.isfinite(theta))
+    theta = jnp.where(finite, theta, _natural(problem.params, u0))
+    r = _residuals(theta, problem)
+    r = jnp.where(jnp.isfinite(r), r, 0.0)
+    codes = jnp.stack([result == getattr(optx.RESULTS, n) for n in STATUS_NAMES])
+    return theta, codes, steps, valid & finite, jnp.sum(r * r)
+
+
+@eqx.filter_jit
+def _solve_items(batch, arrays, u0, solver, max_steps, separable, plain):
+    return jax.vmap(lambda a, u: _one(batch, a, u, solver, max_steps, separable, plain))(arrays, u0)
+
+
+@eqx.filter_jit
+def _gram_items(batch, arrays, theta):
+    """Per item: J^T J (natural parameters) and the number of residuals used."""
+
+    def one(a, th):
+        problem = _item_problem(batch, a)
+        J = jax.jacfwd(_residuals)(th, problem)
+        J = jnp.where(jnp.isfinite(J), J, 0.0)
+        used = jnp.concatenate([(v.sqrt_w > 0).reshape(-1) for v in problem.views])
+        return J.T @ J, jnp.sum(used)
+
+    return jax.vmap(one)(arrays, theta)
+
+
+def _default_batch_solver() -> Any:
+    import lineax as lx  # noqa: PLC0415
+
+    return optx.GaussNewton(rtol=1e-10, atol=1e-12, linear_solver=lx.QR())
+
+
+def _to_unconstrained(params: Sequence[Param], theta: np.ndarray, dtype: Any) -> np.ndarray:
+    if len(theta) == 0:
+        return np.zeros_like(theta)
+    f = jax.vmap(lambda t: _unconstrained(params, t))
+    return np.asarray(f(jnp.asarray(theta, dtype)), np.float64)
+
+
+def _bucket(n: int, multiple: int) -> int:
+    """The padded batch size for n items: a power of two, a multiple of the devices."""
+    size = 1 << max(0, math.ceil(math.log2(max(n, 1))))
+    return max(multiple, -(-size // multiple) * multiple)
+
+
+def _shard(x: Any, mesh: jax.sharding.Mesh | None) -> Any:
+    if mesh is None:
+        return x
+    spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(mesh.axis_names[0]))
+    if jax.process_count() == 1:
+        return jax.device_put(x, spec)
+    # Several hosts: every process holds the whole batch; each contributes its shards.
+    return jax.tree.map(
+        lambda a: jax.make_array_from_callback(a.shape, spec, lambda idx, a=a: a[idx]), x
+    )
+
+
+def _host(x: Any) -> Any:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils  # noqa: PLC0415
+
+        return jax.tree.map(np.asarray, multihost_utils.process_allgather(x, tiled=True))
+    return jax.tree.map(np.asarray, x)
+
+
+def fit_batch(
+    views: Any,
+    free: Any,
+    solver: Any = None,
+    *,
+    overrides: dict | Sequence[dict] | None = None,
+    starts: int = 1,
+    spread: float = 2.0,
+    seed: int = 0,
+    mesh: jax.sharding.Mesh | None = None,
+    noise: float | None = None,
+    separable: bool | str = "auto",
+    exclude_saturated: bool = True,
+    max_steps: int = 256,
+    round_steps: int = 16,
+    tolerance: float = 0.1,
+    dtype: Any = None,
+) -> BatchResult:
+    """Fit B items at once. The inputs are those of :func:`diffshade.fit`, batched:
+
+    - ``views``: ``(scene, images)`` pairs (or :class:`View`), one per view, where
+      ``images`` has a leading batch axis ``(B, H, W, C)`` (and ``weight``, if given,
+      ``(B, H, W)`` or ``(B, H, W, C)``). The scene is the template of every item.
+    - ``overrides``: per-item scene values, a dict from parameter name (as for
+      ``free``) to an array with a leading batch axis, applied to every view; or a list
+      of such dicts, one per view (e.g. per-item light positions). For a free
+      parameter this is the item's start.
+    - ``starts``: K starts per item (multi-start): the item's own start and K - 1 more,
+      each positive parameter scaled by a factor log-uniform in [1/spread, spread]
+      (positions moved by up to ``spread - 1``), seeded by ``seed``; the start with the
+      lowest residual wins (a successful one if any).
+    - ``mesh``: a ``jax.sharding.Mesh`` whose first axis the batch is sharded over
+      (default: all devices; ``None`` and one device: unsharded).
+
+    See the module docstring for how early-finishing items are handled.
+    """
+    views = [
+        v if isinstance(v, View) else View(*v)
+        for v in (views if isinstance(views, list) else list(views))
+    ]
+    if not views:
+        raise ValueError("views: at least one (scene, images) pair is needed")
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    first = views[0].scene
+    params = resolve(first, free)
+    images = [np.asarray(v.image) for v in views]
+    B = images[0].shape[0]
+    for k, im in enumerate(images):
+        if im.ndim not in (3, 4) or im.shape[0] != B:
+            raise ValueError(
+                f"views[{k}].image: expected a leading batch axis of {B} items, got shape "
+                f"{im.shape}"
+            )
+    over = (
+        [dict(overrides or {})] * len(views)
+        if not isinstance(overrides, list | tuple)
+        else [dict(o or {}) for o in overrides]
+    )
+    if len(over) != len(views):
+        raise ValueError(f"overrides: one dict per view ({len(views)}), got {len(over)}")
+    fixed_params = []
+    fixed_values = []
+    for i, o in enumerate(over):
+        ps, vals = [], []
+        for name, value in o.items():
+            p = param(views[i].scene, name)
+            a = np.asarray(value, dtype=np.float64).reshape(B, -1)
+            if a.shape[1] != p.size:
+                raise ValueError(
+                    f"overrides[{name!r}]: expected shape ({B}, {p.size}), got {np.shape(value)}"
+                )
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"overrides[{name!r}]: values must be finite")
+            ps.append(p)
+            vals.append(a)
+        fixed_params.append(tuple(ps))
+        fixed_values.append(vals)
+    pairs = bilinear_pairs(params)
+    colors = tuple(k for k, p in enumerate(params) if p.kind == "color")
+    use_separable = bool(separable) and bool(colors) and not pairs
+
+    # Templates (fragments once per view), then per-item targets and weights.
+    targets, weights = [], []
+    templates = []
+    quantum = 0.0
+    for k, v in enumerate(views):
+        item0 = View(v.scene, images[k][0], None if v.weight is None else np.asarray(v.weight)[0])
+        view0, q = _prepare_view(k, item0, dtype, exclude_saturated, False)
+        quantum = max(quantum, q)
+        templates.append(view0)
+        pix = np.asarray(view0.frags.pixels)
+        c = view0.target.shape[-1]
+        im = images[k]
+        im = im[..., None] if im.ndim == 3 else im
+        im = im[..., :c].astype(np.float64)
+        if np.asarray(v.image).dtype == np.uint8:
+            im = im / 255.0
+        t = im.reshape(B, -1, c)[:, pix]
+        w = np.ones_like(t)
+        if v.weight is not None:
+            wt = np.asarray(v.weight, np.float64)
+            wt = wt[..., None] if wt.ndim == 3 else wt
+            w = w * np.broadcast_to(wt, im.shape).reshape(B, -1, c)[:, pix]
+        bad = ~np.isfinite(t)
+        w[bad] = 0.0
+        t = np.where(bad, 0.0, t)
+        if exclude_saturated and v.scene.clamp:
+            w[t >= 1.0 - 1e-7] = 0.0
+        targets.append(t)
+        weights.append(np.sqrt(w))
+    problem = _Problem(
+        views=tuple(templates), params=params, linear=colors if use_separable else ()
+    )
+
+    # Starts: each item's own, then K - 1 perturbed ones.
+    base = np.repeat(initial(first, params)[None], B, axis=0)
+    for p, vals in zip(fixed_params[0], fixed_values[0], strict=True):
+        if p.name in [q.name for q in params]:
+            k = [q.name for q in params].index(p.name)
+            lo = sum(q.size for q in params[:k])
+            base[:, lo : lo + p.size] = np.maximum(vals, 1e-3) if p.kind != "position" else vals
+    rng = np.random.default_rng(seed)
+    all_starts = [base]
+    kinds = np.concatenate([[q.kind] * q.size for q in params])
+    for _ in range(starts - 1):
+        f = np.exp(rng.uniform(-np.log(spread), np.log(spread), base.shape))
+        shift = rng.uniform(-(spread - 1), spread - 1, base.shape)
+        all_starts.append(np.where(kinds == "position", base + shift, base * f))
+    theta0 = np.concatenate(all_starts)  # (K B, p): start j of item i at j * B + i
+    item_of = np.tile(np.arange(B), starts)
+
+    if mesh is None and len(jax.devices()) > 1:
+        mesh = jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
+    ndev = 1 if mesh is None else int(np.prod(mesh.devices.shape))
+    batch = _Batch(problem=problem, fixed_params=tuple(fixed_params))
+
+    def arrays_for(rows: np.ndarray) -> tuple:
+        items = item_of[rows]
+        return (
+            tuple(jnp.asarray(t[items], dtype) for t in targets),
+            tuple(jnp.asarray(w[items], dtype) for w in weights),
+            tuple(tuple(jnp.asarray(v[items], dtype) for v in vals) for vals in fixed_values),
+        )
+
+    n_all = len(theta0)
+    theta = np.array(theta0, dtype=np.float64)
+    codes = np.zeros((n_all, len(STATUS_NAMES)), bool)
+    steps = np.zeros(n_all, np.int64)
+    valid = np.ones(n_all, bool)
+    rss = np.full(n_all, np.inf)
+    rounds = 0
+
+    def run(todo: np.ndarray, solver: Any, plain: bool) -> None:
+        """Solve items ``todo`` from their current values, in (at most) two rounds: all of
+        them for ``round_steps`` steps, then the ones still going, compacted, for the rest
+        of ``max_steps``. Two step budgets and power-of-two batch sizes keep the number
+        of compiled programs small."""
+        nonlocal rounds
+        active = todo
+        spent = np.zeros(n_all, np.int64)
+        for budget in (min(round_steps, max_steps), max_steps - min(round_steps, max_steps)):
+            if not len(active) or budget <= 0:
+                break
+            rounds += 1
+            size = _bucket(len(active), ndev)
+            rows = np.concatenate([active, np.full(size - len(active), active[0])])
+            u = _to_unconstrained(params, theta[rows], dtype)
+            out = _solve_items(
+                batch,
+                _shard(arrays_for(rows), mesh),
+                _shard(jnp.asarray(u, dtype), mesh),
+                solver,
+                int(budget),
+                use_separable,
+                plain,
+            )
+            th, cd, st, ok, rs = (a[: len(active)] for a in _host(out))
+            theta[active], codes[active], rss[active] = th, cd, rs
+            steps[active] += st
+            spent[active] += st
+            if not plain:
+                valid[active] = ok
+            going = cd[:, STATUS_NAMES.index("nonlinear_max_steps_reached")]
+            active = active[going & (spent[active] < max_steps)]
+
+    with _CompileClock() as clock:
+        t0 = time.perf_counter()
+        everyone = np.arange(n_all)
+        if solver is None:
+            # Gauss-Newton first (under vmap it is cheaper per step than LM's trust
+            # region, whose branches all run); Levenberg-Marquardt for the items where
+            # it did not succeed.
+            run(everyone, _default_batch_solver(), plain=not use_separable)
+            again = np.flatnonzero(~codes[:, 0] | ~np.all(np.isfinite(theta), axis=1))
+            theta[again] = theta0[again]
+            run(again, default_solver(), plain=not use_separable)
+            chosen = default_solver()
+        else:
+            run(everyone, solver, plain=not use_separable)
+            chosen = solver
+        if use_separable:
+            # Finish the items whose closed form did not hold with the plain solve.
+            run(np.flatnonzero(~valid), chosen, plain=True)
+        seconds = time.perf_counter() - t0
+    compile_seconds = clock.seconds
+
+    # Best start per item.
+    ok_status = codes[:, 0]
+    score = np.where(np.isfinite(rss), rss, np.inf) + np.where(ok_status, 0.0, 1e300)
+    score = score.reshape(starts, B)
+    best = np.argmin(score, axis=0)
+    rows = best * B + np.arange(B)
+    theta_b = theta[rows]
+    gram, n_used = _host(_gram_items(batch, arrays_for(rows), jnp.asarray(theta_b, dtype)))
+    comps = [c for q in params for c in q.components]
+    p = len(comps)
+    items, values, errors, status, undetermined = [], [], [], [], []
+    for i in range(B):
+        r = rows[i]
+        name = STATUS_NAMES[int(np.argmax(codes[r]))] if codes[r].any() else "unknown"
+        n = int(n_used[i])
+        rms_i = math.sqrt(rss[r] / n) if n and np.isfinite(rss[r]) else float("nan")
+        sigma = (
+            float(noise) if noise is not None else (math.sqrt(rss[r] / max(n - p, 1)) if n else 0.0)
+        )
+        scale = np.maximum(np.abs(theta_b[i]), 1e-3)
+        Gs = gram[i] * np.outer(scale, scale)
+        lam, vec = np.linalg.eigh(Gs)
+        order = np.argsort(lam)[::-1]
+        s = np.sqrt(np.maximum(lam[order], 0.0))
+        Vt = vec[:, order].T
+        unc = uncertainty(
+            params,
+            s,
+            Vt,
+            scale,
+            sigma,
+            max(sigma, quantum),
+            tolerance,
+            float(np.finfo(np.dtype(dtype)).eps),
+        )
+        values.append(theta_b[i])
+        errors.append(unc["errors"])
+        status.append(name)
+        undetermined.append(unc["undetermined"])
+        pv, pe = split(params, theta_b[i]), split(params, unc["errors"])
+        items.append(
+            {
+                "params": {
+                    q.name: (float(a[0]) if q.size == 1 else a.tolist())
+                    for q, a in zip(params, pv, strict=True)
+                },
+                "stderr": {
+                    q.name: (float(e[0]) if q.size == 1 else e.tolist())
+                    for q, e in zip(params, pe, strict=True)
+                },
+                "status": name,
+                "converged": name == "successful",
+                "steps": int(steps[r]),
+                "rms": rms_i,
+                "undetermined": unc["undetermined"],
+                "start": int(best[i]),
+            }
+        )
+    return BatchResult(
+        components=comps,
+        values=np.asarray(values),
+        errors=np.asarray(errors),
+        status=status,
+        steps=steps[rows],
+        rms=np.array([it["rms"] for it in items]),
+        start=best,
+        undetermined=undetermined,
+        items=items,
+        seconds=max(seconds - compile_seconds, 0.0),
+        compile_seconds=compile_seconds,
+        devices=ndev,
+        rounds=rounds,
+    )
