@@ -162,6 +162,42 @@ def _gram_items(batch, arrays, theta):
     return jax.vmap(one)(arrays, theta)
 
 
+START_RANGES = {
+    "color": ("uniform", 0.05, 1.0),
+    "shininess": ("log", 1.0, 1000.0),
+    "attenuation": ("log", 1e-3, 1.0),
+    "spot_exponent": ("log", 0.1, 100.0),
+    "position": ("shift", -1.0, 1.0),
+}
+
+
+def _draw_starts(rng: np.random.Generator, params: Sequence[Param], base: np.ndarray):
+    out = base.copy()
+    lo = 0
+    for p in params:
+        key = p.name.rsplit(".", 1)[1]
+        kind = (
+            "color"
+            if p.kind == "color"
+            else "position"
+            if p.kind == "position"
+            else "attenuation"
+            if key.endswith("attenuation")
+            else key
+        )
+        how, a, b = START_RANGES[kind]
+        shape = (len(base), p.size)
+        sl = slice(lo, lo + p.size)
+        if how == "uniform":
+            out[:, sl] = rng.uniform(a, b, shape)
+        elif how == "log":
+            out[:, sl] = np.exp(rng.uniform(np.log(a), np.log(b), shape))
+        else:
+            out[:, sl] = base[:, sl] + rng.uniform(a, b, shape)
+        lo += p.size
+    return out
+
+
 def _default_batch_solver() -> Any:
     import lineax as lx  # noqa: PLC0415
 
@@ -208,7 +244,6 @@ def fit_batch(
     *,
     overrides: dict | Sequence[dict] | None = None,
     starts: int = 1,
-    spread: float = 2.0,
     seed: int = 0,
     mesh: jax.sharding.Mesh | None = None,
     noise: float | None = None,
@@ -228,10 +263,12 @@ def fit_batch(
       ``free``) to an array with a leading batch axis, applied to every view; or a list
       of such dicts, one per view (e.g. per-item light positions). For a free
       parameter this is the item's start.
-    - ``starts``: K starts per item (multi-start): the item's own start and K - 1 more,
-      each positive parameter scaled by a factor log-uniform in [1/spread, spread]
-      (positions moved by up to ``spread - 1``), seeded by ``seed``; the start with the
-      lowest residual wins (a successful one if any).
+    - ``starts``: K starts per item (multi-start): the item's own start and K - 1 more
+      drawn from :data:`START_RANGES` (colors uniform in [0.05, 1], shininess
+      log-uniform in [1, 1000], attenuation log-uniform in [1e-3, 1], spot exponent
+      log-uniform in [0.1, 100]; positions the item's own moved by up to 1 in each
+      coordinate), seeded by ``seed``; the start with the lowest residual wins (a
+      successful one if any).
     - ``mesh``: a ``jax.sharding.Mesh`` whose first axis the batch is sharded over
       (default: all devices; ``None`` and one device: unsharded).
 
@@ -324,11 +361,8 @@ def fit_batch(
             base[:, lo : lo + p.size] = np.maximum(vals, 1e-3) if p.kind != "position" else vals
     rng = np.random.default_rng(seed)
     all_starts = [base]
-    kinds = np.concatenate([[q.kind] * q.size for q in params])
     for _ in range(starts - 1):
-        f = np.exp(rng.uniform(-np.log(spread), np.log(spread), base.shape))
-        shift = rng.uniform(-(spread - 1), spread - 1, base.shape)
-        all_starts.append(np.where(kinds == "position", base + shift, base * f))
+        all_starts.append(_draw_starts(rng, params, base))
     theta0 = np.concatenate(all_starts)  # (K B, p): start j of item i at j * B + i
     item_of = np.tile(np.arange(B), starts)
 
@@ -462,6 +496,7 @@ def fit_batch(
                 "steps": int(steps[r]),
                 "rms": rms_i,
                 "undetermined": unc["undetermined"],
+                "determined": not unc["undetermined"] and n > 0,
                 "start": int(best[i]),
             }
         )

@@ -533,7 +533,8 @@ def _quantum(image: np.ndarray, is_8bit: bool, original: Any) -> float:
         if np.issubdtype(np.asarray(original).dtype, np.floating)
         else np.finfo(np.float32).eps
     )
-    return float(eps) * max(1.0, float(np.nanmax(np.abs(image)))) / math.sqrt(12)
+    finite = np.abs(image[np.isfinite(image)])
+    return float(eps) * max(1.0, float(finite.max()) if finite.size else 1.0) / math.sqrt(12)
 
 
 def fit(
@@ -548,6 +549,7 @@ def fit(
     max_steps: int = 256,
     tolerance: float = 0.1,
     dtype: Any = None,
+    coarse_to_fine: int = 0,
 ) -> FitResult:
     """Fit the ``free`` parameters to one or more views.
 
@@ -571,8 +573,26 @@ def fit(
     - ``tolerance``: a direction of parameter space is undetermined when its relative
       standard error exceeds this.
     - ``dtype``: the precision of the solve (default: JAX's default float).
+    - ``coarse_to_fine``: fit first on images this many times halved (a pyramid of box
+      filters, scikit-image's ``downscale_local_mean``, rendered at the matching
+      viewport), each level starting from the one below; the full-resolution fit
+      starts from there. A cheap way to widen the basin of convergence.
     """
     views = _as_views(views)
+    if coarse_to_fine:
+        return _coarse_to_fine(
+            views,
+            free,
+            solver,
+            coarse_to_fine,
+            noise=noise,
+            separable=separable,
+            exclude_saturated=exclude_saturated,
+            srgb=srgb,
+            max_steps=max_steps,
+            tolerance=tolerance,
+            dtype=dtype,
+        )
     dtype = jnp.result_type(float) if dtype is None else dtype
     first = views[0].scene
     params = resolve(first, free)
@@ -657,6 +677,57 @@ class _CompileClock:
 
     def __exit__(self, *exc: Any) -> None:
         _CompileClock._open.remove(self)
+
+
+def _coarse_to_fine(views: list[View], free: Any, solver: Any, levels: int, **kw: Any):
+    from skimage.transform import downscale_local_mean  # noqa: PLC0415
+
+    first = views[0].scene
+    params = resolve(first, free)
+    w, h = first.viewport.width, first.viewport.height
+    levels = min(int(levels), int(math.log2(max(1, min(w, h) // 8))))  # keep >= 8 pixels
+    current = views
+    seconds = compile_seconds = 0.0
+    steps = 0
+    for level in range(levels, -1, -1):
+        f = 2**level
+        if level:
+            level_views = []
+            for v in current:
+                sc = v.scene
+                vp = type(sc.viewport)(sc.viewport.width // f, sc.viewport.height // f)
+                image = np.asarray(v.image, dtype=np.float64)
+                image = image[..., None] if image.ndim == 2 else image
+                image = image[: vp.height * f, : vp.width * f]
+                small = downscale_local_mean(image, (f, f, 1))
+                weight = (
+                    None
+                    if v.weight is None
+                    else downscale_local_mean(
+                        np.asarray(v.weight, np.float64)[: vp.height * f, : vp.width * f],
+                        (f, f) + (1,) * (np.ndim(v.weight) - 2),
+                    )
+                )
+                level_views.append(View(eqx.tree_at(lambda t: t.viewport, sc, vp), small, weight))
+        else:
+            level_views = current
+        # A coarse level only needs to bring the start closer: a few steps suffice.
+        level_kw = dict(kw, max_steps=min(kw["max_steps"], 16)) if level else kw
+        result = fit(level_views, [p.name for p in params], solver, **level_kw)
+        seconds += result.seconds
+        compile_seconds += result.compile_seconds
+        steps += result.steps
+        current = [
+            View(
+                inject(v.scene, params, jnp.asarray(result.values, v.scene.dtype)),
+                v.image,
+                v.weight,
+            )
+            for v in current
+        ]
+    result.seconds, result.compile_seconds, result.steps = seconds, compile_seconds, steps
+    result.method = f"coarse-to-fine ({levels} coarser levels), then {result.method}"
+    return result
 
 
 # --------------------------------------------------------------------- uncertainty
