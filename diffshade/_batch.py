@@ -143,9 +143,22 @@ def _one(
     return theta, codes, steps, valid & finite, jnp.sum(r * r)
 
 
-@eqx.filter_jit
-def _solve_items(batch, arrays, u0, solver, max_steps, separable, plain):
+def _solve_items_impl(batch, arrays, u0, solver_arrays, solver_static, max_steps, separable, plain):
+    solver = eqx.combine(solver_arrays, solver_static)
     return jax.vmap(lambda a, u: _one(batch, a, u, solver, max_steps, separable, plain))(arrays, u0)
+
+
+# jax.jit rather than eqx.filter_jit: its calls return at once, so the shards of a batch
+# run on their devices at the same time (filter_jit waits for each result).
+_solve_jit = jax.jit(
+    _solve_items_impl,
+    static_argnames=("solver_static", "max_steps", "separable", "plain"),
+)
+
+
+def _solve_items(batch, arrays, u0, *, solver, max_steps, separable, plain):
+    solver_arrays, solver_static = eqx.partition(solver, eqx.is_array)
+    return _solve_jit(batch, arrays, u0, solver_arrays, solver_static, max_steps, separable, plain)
 
 
 @eqx.filter_jit
@@ -217,24 +230,45 @@ def _bucket(n: int, multiple: int) -> int:
     return max(multiple, -(-size // multiple) * multiple)
 
 
-def _shard(x: Any, mesh: jax.sharding.Mesh | None) -> Any:
+def _devices(mesh: jax.sharding.Mesh | None) -> list:
     if mesh is None:
-        return x
-    spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(mesh.axis_names[0]))
-    if jax.process_count() == 1:
-        return jax.device_put(x, spec)
-    # Several hosts: every process holds the whole batch; each contributes its shards.
-    return jax.tree.map(
-        lambda a: jax.make_array_from_callback(a.shape, spec, lambda idx, a=a: a[idx]), x
-    )
+        return list(jax.devices())
+    return list(np.asarray(mesh.devices).reshape(-1))
 
 
-def _host(x: Any) -> Any:
+def _run_sharded(
+    devices: list, on_device: dict, solve: Any, arrays: tuple, u: np.ndarray, dtype: Any
+) -> Any:
+    """Split the batch axis into one contiguous shard per device (of all hosts), solve
+    each on its device, and gather the results on every host.
+
+    Each process dispatches the shards of its own devices; the calls return at once, so
+    the devices work at the same time, each on its own shard, with no collective inside
+    a solve (a vmapped solve's loop ends when its own shard is done). Across hosts the
+    results are gathered with ``jax.experimental.multihost_utils``."""
+    n = len(u)
+    per = -(-n // len(devices))
+    futures = []
+    for k, device in enumerate(devices):
+        if device.process_index != jax.process_index():
+            continue
+        rows = np.arange(k * per, (k + 1) * per) % n  # the last shard wraps around
+        args = jax.device_put(jax.tree.map(lambda a, rows=rows: a[rows], arrays), device)
+        u_d = jax.device_put(jnp.asarray(u[rows], dtype), device)
+        futures.append((k, solve(on_device[device], args, u_d)))
+    local = {k: jax.tree.map(np.asarray, out) for k, out in futures}
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils  # noqa: PLC0415
 
-        return jax.tree.map(np.asarray, multihost_utils.process_allgather(x, tiled=True))
-    return jax.tree.map(np.asarray, x)
+        mine = np.array(sorted(local))
+        stacked = jax.tree.map(lambda *xs: np.stack(xs), *[local[k] for k in mine])
+        ids, outs = jax.tree.map(np.asarray, multihost_utils.process_allgather((mine, stacked)))
+        local = {}
+        for p in range(ids.shape[0]):
+            for j, k in enumerate(ids[p]):
+                local[int(k)] = jax.tree.map(lambda a, p=p, j=j: a[p, j], outs)
+    shards = [local[k] for k in range(len(devices))]
+    return jax.tree.map(lambda *xs: np.concatenate(xs)[:n], *shards)
 
 
 def fit_batch(
@@ -366,10 +400,12 @@ def fit_batch(
     theta0 = np.concatenate(all_starts)  # (K B, p): start j of item i at j * B + i
     item_of = np.tile(np.arange(B), starts)
 
-    if mesh is None and len(jax.devices()) > 1:
-        mesh = jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
-    ndev = 1 if mesh is None else int(np.prod(mesh.devices.shape))
+    devices = _devices(mesh)
+    ndev = len(devices)
     batch = _Batch(problem=problem, fixed_params=tuple(fixed_params))
+    on_device = {
+        d: jax.device_put(batch, d) for d in devices if d.process_index == jax.process_index()
+    }
 
     def arrays_for(rows: np.ndarray) -> tuple:
         items = item_of[rows]
@@ -402,16 +438,20 @@ def fit_batch(
             size = _bucket(len(active), ndev)
             rows = np.concatenate([active, np.full(size - len(active), active[0])])
             u = _to_unconstrained(params, theta[rows], dtype)
-            out = _solve_items(
-                batch,
-                _shard(arrays_for(rows), mesh),
-                _shard(jnp.asarray(u, dtype), mesh),
-                solver,
-                int(budget),
-                use_separable,
-                plain,
-            )
-            th, cd, st, ok, rs = (a[: len(active)] for a in _host(out))
+
+            def solve(batch_d, args, u_d, budget=int(budget), solver=solver, plain=plain):
+                return _solve_items(
+                    batch_d,
+                    args,
+                    u_d,
+                    solver=solver,
+                    max_steps=budget,
+                    separable=use_separable,
+                    plain=plain,
+                )
+
+            out = _run_sharded(devices, on_device, solve, arrays_for(rows), u, dtype)
+            th, cd, st, ok, rs = (a[: len(active)] for a in out)
             theta[active], codes[active], rss[active] = th, cd, rs
             steps[active] += st
             spent[active] += st
@@ -448,7 +488,9 @@ def fit_batch(
     best = np.argmin(score, axis=0)
     rows = best * B + np.arange(B)
     theta_b = theta[rows]
-    gram, n_used = _host(_gram_items(batch, arrays_for(rows), jnp.asarray(theta_b, dtype)))
+    gram, n_used = jax.tree.map(
+        np.asarray, _gram_items(batch, arrays_for(rows), jnp.asarray(theta_b, dtype))
+    )
     comps = [c for q in params for c in q.components]
     p = len(comps)
     items, values, errors, status, undetermined = [], [], [], [], []

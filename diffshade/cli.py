@@ -166,6 +166,141 @@ def _fit(args: argparse.Namespace) -> None:
         print(result.summary())
 
 
+NEUTRAL_START = {
+    "ambient": 0.2,
+    "diffuse": 0.5,
+    "specular": 0.5,
+    "emission": 0.05,
+    "shininess": 20.0,
+    "constant_attenuation": 1.0,
+    "linear_attenuation": 0.1,
+    "quadratic_attenuation": 0.05,
+    "spot_exponent": 2.0,
+}
+
+
+def _structure_key(scene) -> str:
+    """What must be equal for items to share a batch: everything but the fitted values
+    (geometry, camera, switches, spot directions, light kinds)."""
+    import json  # noqa: PLC0415
+
+    import diffshade as ds  # noqa: PLC0415
+
+    d = ds.scene_to_dict(scene)
+    for key in ("ambient", "diffuse", "specular", "emission", "shininess"):
+        d["material"].pop(key)
+    d["light_model"].pop("ambient")
+    for light in d["lights"]:
+        w = light["position"][3]
+        for key in (
+            "ambient",
+            "diffuse",
+            "specular",
+            "position",
+            "constant_attenuation",
+            "linear_attenuation",
+            "quadratic_attenuation",
+            "spot_exponent",
+        ):
+            light.pop(key)
+        light["w"] = w
+    return json.dumps(d, sort_keys=True)
+
+
+def _fit_batch(args: argparse.Namespace) -> None:
+    import json  # noqa: PLC0415
+
+    import jax  # noqa: PLC0415
+
+    jax.config.update("jax_enable_x64", True)
+    _enable_compile_cache()
+    import numpy as np  # noqa: PLC0415
+
+    import data_synth  # noqa: PLC0415
+    import diffshade as ds  # noqa: PLC0415
+    from diffshade._params import allowed_names, get, param  # noqa: PLC0415
+
+    dataset = data_synth.load(args.dataset)
+    done: set[str] = set()
+    out_path = Path(args.out) if args.out else None
+    if out_path is not None and out_path.exists():
+        for line in out_path.read_text().splitlines():
+            try:
+                done.add(json.loads(line)["id"])
+            except (ValueError, KeyError):
+                continue  # a line cut short by an interrupted run is redone
+    todo = [s for s in dataset if s.id not in done]
+    free = [n.strip() for n in args.free.split(",") if n.strip()]
+    groups: dict[tuple, list] = {}
+    for sample in todo:
+        key = (len(sample.views),) + tuple(
+            (_structure_key(v.scene), v.image.shape) for v in sample.views
+        )
+        groups.setdefault(key, []).append(sample)
+    sink = out_path.open("a") if out_path is not None else sys.stdout
+    total, finished = len(todo), 0
+    start_time = time.perf_counter()
+    _progress(finished, total, start_time, len(done))
+    try:
+        for samples in groups.values():
+            for lo in range(0, len(samples), args.chunk):
+                chunk = samples[lo : lo + args.chunk]
+                views = []
+                overrides = []
+                for k in range(len(chunk[0].views)):
+                    template = chunk[0].views[k].scene
+                    images = np.stack([s.views[k].image for s in chunk])
+                    views.append((template, images))
+                    over = {}
+                    for name in allowed_names(template):
+                        p = param(template, name)
+                        values = np.stack([np.asarray(get(s.views[k].scene, p)) for s in chunk])
+                        if name in free:
+                            if args.start == "neutral" and p.kind != "position":
+                                key = name.rsplit(".", 1)[1]
+                                values = np.full_like(values, NEUTRAL_START[key])
+                            over[name] = values
+                        elif not np.all(values == values[:1]):
+                            over[name] = values
+                    overrides.append(over)
+                result = ds.fit_batch(
+                    views,
+                    free,
+                    ds.make_solver(args.solver) if args.solver else None,
+                    overrides=overrides,
+                    starts=args.starts,
+                )
+                share = result.seconds / len(chunk)
+                for sample, item in zip(chunk, result.items, strict=True):
+                    line = {
+                        "id": sample.id,
+                        **item,
+                        "seconds": share,
+                        "compile_seconds": result.compile_seconds,
+                    }
+                    sink.write(json.dumps(line) + "\n")
+                sink.flush()
+                finished += len(chunk)
+                _progress(finished, total, start_time, len(done))
+    finally:
+        if sink is not sys.stdout:
+            sink.close()
+    print(file=sys.stderr)
+
+
+def _progress(done: int, total: int, start: float, skipped: int) -> None:
+    width = 30
+    filled = int(width * done / total) if total else width
+    bar = "=" * filled + ">" * (filled < width) + " " * (width - filled - 1)
+    note = f" ({skipped} already done)" if skipped else ""
+    print(
+        f"\rfit-batch {done}/{total} [{bar}] {time.perf_counter() - start:.1f} s{note}",
+        end="",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="diffshade",
@@ -205,6 +340,32 @@ def build_parser() -> argparse.ArgumentParser:
     )
     f.add_argument("--max-steps", type=int, default=None)
     f.set_defaults(run=_fit)
+    b = sub.add_parser("fit-batch", help="fit every sample of a data_synth dataset")
+    b.add_argument("--dataset", required=True, help="a data_synth dataset folder")
+    b.add_argument(
+        "--free",
+        default="material.diffuse,material.specular,material.shininess",
+        help="comma-separated parameters (default: diffuse, specular, shininess)",
+    )
+    b.add_argument(
+        "--out", default=None, help="JSON lines file; items already in it are skipped (resume)"
+    )
+    b.add_argument(
+        "--solver",
+        default=None,
+        choices=["lm", "gn", "dogleg", "bfgs", "lbfgs", "cg", "adam"],
+        help="default: Gauss-Newton, then Levenberg-Marquardt where it fails",
+    )
+    b.add_argument(
+        "--start",
+        default="neutral",
+        choices=["neutral", "scene"],
+        help="start the free parameters at neutral values (colors 0.5, shininess "
+        "20, ...) or at the scenes' own values",
+    )
+    b.add_argument("--starts", type=int, default=1, help="starts per item (multi-start)")
+    b.add_argument("--chunk", type=int, default=256, help="items per batch")
+    b.set_defaults(run=_fit_batch)
     d = sub.add_parser("demo", help="render the lecture's sphere (no arguments needed)")
     d.add_argument("--out", default=".", help="folder for the images (default: here)")
     d.set_defaults(run=_demo)

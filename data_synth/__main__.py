@@ -1,0 +1,82 @@
+"""``python -m data_synth --n N --seed S --out DIR [options]``: generate a dataset.
+
+Exit status 0 on success, 1 when the folder may not be written (it holds another
+dataset, or this one without ``--resume``), 2 for bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _noise(spec: str) -> str:
+    from ._noise import parse_noise  # noqa: PLC0415
+
+    try:
+        return parse_noise(spec).spec
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix("noise: ")) from None
+
+
+def parser() -> argparse.ArgumentParser:
+    from ._presets import PRESETS  # noqa: PLC0415
+
+    p = argparse.ArgumentParser(
+        prog="python -m data_synth",
+        description="Render a synthetic dataset of lit spheres with known ground truth.",
+    )
+    p.add_argument("--n", type=int, required=True, help="number of samples")
+    p.add_argument("--seed", type=int, required=True, help="random seed (>= 0)")
+    p.add_argument("--out", required=True, help="output folder (created if needed)")
+    p.add_argument("--preset", default="general", choices=list(PRESETS), help="default: general")
+    p.add_argument(
+        "--noise",
+        type=_noise,
+        default="none",
+        metavar="SPEC",
+        help="none (default), gaussian:SIGMA or poisson:PEAK; on the whole image",
+    )
+    p.add_argument(
+        "--bits", default="float", choices=["8", "float"], help="float (EXR) or 8 (EXR + PNG)"
+    )
+    p.add_argument("--size", type=int, default=64, metavar="PX", help="image size (default 64)")
+    p.add_argument("--resume", action="store_true", help="complete or repair a dataset in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = parser()
+    args = p.parse_args(argv)
+    from diffshade import set_cpu_flags  # noqa: PLC0415
+
+    from ._generate import generate, make_settings  # noqa: PLC0415
+    from ._manifest import DatasetError  # noqa: PLC0415
+
+    try:
+        make_settings(args.n, args.seed, args.preset, args.noise, args.bits, args.size)
+    except ValueError as e:
+        p.error(str(e))
+    set_cpu_flags()
+    try:
+        summary = generate(
+            args.out,
+            args.n,
+            args.seed,
+            preset=args.preset,
+            noise=args.noise,
+            bits=args.bits,
+            size=args.size,
+            resume=args.resume,
+            progress=not args.quiet,
+        )
+    except DatasetError as e:
+        print(f"python -m data_synth: error: {e}", file=sys.stderr)
+        return 1
+    print(f"wrote {summary.manifest}: {summary.generated} samples rendered, {summary.reused} kept")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
