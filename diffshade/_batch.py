@@ -494,6 +494,9 @@ def fit_batch(
     comps = [c for q in params for c in q.components]
     p = len(comps)
     items, values, errors, status, undetermined = [], [], [], [], []
+    # Singular values of every item's scaled Jacobian, from its J^T J, all at once.
+    scales = np.maximum(np.abs(theta_b), 1e-3)
+    lams, vecs = np.linalg.eigh(gram * scales[:, :, None] * scales[:, None, :])
     for i in range(B):
         r = rows[i]
         name = STATUS_NAMES[int(np.argmax(codes[r]))] if codes[r].any() else "unknown"
@@ -502,12 +505,9 @@ def fit_batch(
         sigma = (
             float(noise) if noise is not None else (math.sqrt(rss[r] / max(n - p, 1)) if n else 0.0)
         )
-        scale = np.maximum(np.abs(theta_b[i]), 1e-3)
-        Gs = gram[i] * np.outer(scale, scale)
-        lam, vec = np.linalg.eigh(Gs)
-        order = np.argsort(lam)[::-1]
-        s = np.sqrt(np.maximum(lam[order], 0.0))
-        Vt = vec[:, order].T
+        scale = scales[i]
+        s = np.sqrt(np.maximum(lams[i][::-1], 0.0))
+        Vt = vecs[i][:, ::-1].T
         unc = uncertainty(
             params,
             s,
