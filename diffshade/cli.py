@@ -224,11 +224,17 @@ def _fit_batch(args: argparse.Namespace) -> None:
     done: set[str] = set()
     out_path = Path(args.out) if args.out else None
     if out_path is not None and out_path.exists():
+        kept = []
         for line in out_path.read_text().splitlines():
             try:
                 done.add(json.loads(line)["id"])
-            except (ValueError, KeyError):
-                continue  # a line cut short by an interrupted run is redone
+                kept.append(line)
+            except (ValueError, KeyError, TypeError):
+                continue  # a line cut short by an interrupted run: that item is redone
+        from ._io import atomic_write  # noqa: PLC0415
+
+        text = "".join(line + "\n" for line in kept)
+        atomic_write(out_path, lambda tmp: Path(tmp).write_text(text))
     todo = [s for s in dataset if s.id not in done]
     free = [n.strip() for n in args.free.split(",") if n.strip()]
     groups: dict[tuple, list] = {}

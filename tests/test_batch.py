@@ -162,3 +162,53 @@ def test_separable_and_coarse_to_fine_agree_with_the_plain_solve():
     for r in (sep, c2f):
         assert r.status == "successful"
         np.testing.assert_allclose(r.values, plain.values, rtol=1e-8)
+
+
+def test_fit_batch_command_writes_json_lines_and_resumes(tmp_path):
+    import data_synth
+
+    data = tmp_path / "data"
+    data_synth.generate(data, n=5, seed=3, preset="lecture", size=32, progress=False)
+    out = tmp_path / "fits.jsonl"
+    cmd = [
+        sys.executable,
+        "-m",
+        "diffshade",
+        "fit-batch",
+        "--dataset",
+        str(data),
+        "--out",
+        str(out),
+    ]
+    env = dict(os.environ, DIFFSHADE_CACHE=str(tmp_path / "cache"))
+    r = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "fit-batch 5/5" in r.stderr  # the progress bar
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [line["id"] for line in lines] == [s.id for s in data_synth.load(data)]
+    truth = {s.id: s.truth for s in data_synth.load(data)}
+    for line in lines:
+        assert set(line) >= {
+            "id",
+            "params",
+            "stderr",
+            "status",
+            "converged",
+            "steps",
+            "rms",
+            "seconds",
+            "compile_seconds",
+            "undetermined",
+        }
+        assert line["status"] == "successful"
+        np.testing.assert_allclose(
+            line["params"]["material.shininess"], truth[line["id"]]["material.shininess"], rtol=1e-4
+        )
+    # An interrupted run: two results and half a line. The rerun skips the finished items.
+    text = out.read_text().splitlines()
+    out.write_text("\n".join(text[:2]) + "\n" + text[2][:20])
+    r = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "2 already done" in r.stderr
+    again = [json.loads(line) for line in out.read_text().splitlines() if line.endswith("}")]
+    assert sorted(line["id"] for line in again) == sorted(truth)
