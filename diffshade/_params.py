@@ -95,6 +95,8 @@ def get(scene: Scene, p: Param) -> jax.Array:
     leaf = get_leaf(scene, p.name)
     if p.kind in ("color", "position") and leaf.ndim == 1:
         return leaf[:3]
+    if p.size == 3 and leaf.ndim == 0:  # a gray color put in with eqx.tree_at
+        return jnp.broadcast_to(leaf, (3,))
     return jnp.reshape(leaf, (p.size,))
 
 
@@ -104,6 +106,8 @@ def put(scene: Scene, p: Param, value: jax.Array) -> Scene:
     leaf = getattr(owner(scene), key)
     if p.kind in ("color", "position") and leaf.ndim == 1:
         new = leaf.at[:3].set(value.astype(leaf.dtype))
+    elif p.size == 3 and leaf.ndim == 0:  # a gray color put in with eqx.tree_at: RGBA now
+        new = jnp.concatenate([value.astype(leaf.dtype), jnp.ones((1,), leaf.dtype)])
     else:
         new = jnp.reshape(value, leaf.shape).astype(leaf.dtype)
     return eqx.tree_at(lambda s: getattr(owner(s), key), scene, new)
