@@ -31,17 +31,15 @@ import optimistix as optx
 from ._fit import (
     STATUS_NAMES,
     View,
-    _assemble,
     _CompileClock,
     _natural,
-    _plain_residuals,
     _prepare_view,
     _Problem,
     _residuals,
-    _run_solver,
-    _separable,
     _unconstrained,
     default_solver,
+    plain_solve,
+    separable_solve,
     uncertainty,
 )
 from ._params import Param, bilinear_pairs, initial, param, put, resolve, split
@@ -116,24 +114,9 @@ def _one(
     """One item's solve (vmapped by the caller)."""
     problem = _item_problem(batch, arrays)
     if separable and not plain:
-        nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
-        parts = split(problem.params, u0)
-        un0 = jnp.concatenate([parts[k] for k in nonlinear]) if nonlinear else u0[:0]
-        if nonlinear:
-            un, result, steps = _run_solver(
-                lambda y, p: _separable(y, p)[0], solver, un0, problem, max_steps
-            )
-        else:
-            un, result, steps = un0, optx.RESULTS.successful, jnp.array(0)
-        linear_res, theta_l = _separable(un, problem)
-        theta = _assemble(problem, un, theta_l)
-        clamped = _residuals(theta, problem)
-        gap = jnp.max(jnp.abs(clamped - linear_res))
-        tol = 100 * jnp.finfo(theta.dtype).eps * (1 + jnp.max(jnp.abs(clamped)))
-        valid = (jnp.min(theta_l) >= 0) & (gap <= tol)
+        theta, result, steps, valid = separable_solve(problem, u0, solver, max_steps)
     else:
-        u, result, steps = _run_solver(_plain_residuals, solver, u0, problem, max_steps)
-        theta = _natural(problem.params, u)
+        theta, result, steps = plain_solve(problem, u0, solver, max_steps)
         valid = jnp.array(True)
     finite = jnp.all(jnp.isfinite(theta))
     theta = jnp.where(finite, theta, _natural(problem.params, u0))

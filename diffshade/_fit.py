@@ -387,8 +387,7 @@ def _is_result(result: Any, name: str) -> jax.Array:
     return result == getattr(optx.RESULTS, name)
 
 
-@eqx.filter_jit
-def _solve_separable(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
+def separable_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
     """The separable solve: the nonlinear parameters by ``solver``, the colors in closed
     form. Also says whether the closed form holds at the result (colors >= 0 and the
     clamp inactive on the pixels used: it assumes the unclamped, linear image)."""
@@ -410,10 +409,16 @@ def _solve_separable(problem: _Problem, u0: jax.Array, solver: Any, max_steps: i
     return theta, result, steps, valid
 
 
-@eqx.filter_jit
-def _solve_plain(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
+def plain_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
+    """The plain solve over all parameters; natural values at the result."""
     u, result, steps = _run_solver(_plain_residuals, solver, u0, problem, max_steps)
     return _natural(problem.params, u), result, steps
+
+
+_solve_separable = eqx.filter_jit(separable_solve)
+
+
+_solve_plain = eqx.filter_jit(plain_solve)
 
 
 @eqx.filter_jit

@@ -186,22 +186,15 @@ def _structure_key(scene) -> str:
 
     import diffshade as ds  # noqa: PLC0415
 
+    from ._params import LIGHT_KEYS, MATERIAL_KEYS  # noqa: PLC0415
+
     d = ds.scene_to_dict(scene)
-    for key in ("ambient", "diffuse", "specular", "emission", "shininess"):
+    for key in MATERIAL_KEYS:
         d["material"].pop(key)
     d["light_model"].pop("ambient")
     for light in d["lights"]:
         w = light["position"][3]
-        for key in (
-            "ambient",
-            "diffuse",
-            "specular",
-            "position",
-            "constant_attenuation",
-            "linear_attenuation",
-            "quadratic_attenuation",
-            "spot_exponent",
-        ):
+        for key in LIGHT_KEYS:
             light.pop(key)
         light["w"] = w
     return json.dumps(d, sort_keys=True)

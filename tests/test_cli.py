@@ -21,15 +21,23 @@ def run(*args, cwd):
     )
 
 
-def test_demo_writes_the_lecture_sphere(tmp_path):
+def test_demo_renders_the_lecture_sphere_and_fits_it_back(tmp_path):
     r = run("demo", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert "lecture" in r.stdout and "rendered in" in r.stdout
+    assert "glutSolidSphere(1.0, 20, 16)" in r.stdout and "rendered:" in r.stdout
+    assert "from a perturbed start: successful" in r.stdout and "recovered" in r.stdout
     img = ds.read_image(tmp_path / "lecture_sphere.png")
     assert img.shape == (500, 500, 3)
-    scene = ds.cast(ds.read_image_scene(tmp_path / "lecture_sphere.exr"), np.float32)
-    want = ds.to_8bit(np.asarray(ds.render(scene)))  # the CLI renders in float32
+    scene = ds.read_image_scene(tmp_path / "lecture_sphere.exr")
+    assert scene.geometry == ds.GlutSphere(1.0, 20, 16) and scene.shade_model == "smooth"
+    want = ds.to_8bit(np.asarray(ds.render(scene)))  # the demo renders in float64 too
     np.testing.assert_array_equal(np.round(img * 255).astype(np.uint8), want)
+    sheet = ds.read_image(tmp_path / "lecture_fit.png")
+    assert sheet.shape == (500, 1500, 3)
+    assert sheet[:, 1000:].max() < 0.05  # |fit - target| x 10^4 stays dark: a close fit
+    # the recovered values as printed
+    line = next(x for x in r.stdout.splitlines() if x.strip().startswith("material.shininess"))
+    assert line.split()[-2] == "25"
 
 
 def test_render_command(tmp_path):
