@@ -35,6 +35,7 @@ Solver failures never escape as NaN values or exceptions: solves run with
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
@@ -427,17 +428,89 @@ def _jacobian(theta: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array
     return _residuals(theta, problem), jax.jacfwd(_residuals)(theta, problem)
 
 
+def _precision(dtype: Any) -> Any:
+    """A float32 solve while float64 is on runs with float64 off: the solvers' own
+    scalars (step sizes, trust radii) would otherwise come out float64 and clash."""
+    if jnp.dtype(dtype) == jnp.float32 and jax.config.jax_enable_x64:
+        return jax.enable_x64(False)
+    return contextlib.nullcontext()
+
+
+@eqx.filter_jit
+def _rss_jit(theta: jax.Array, problem: _Problem) -> jax.Array:
+    r = _residuals(theta, problem)
+    return jnp.sum(jnp.where(jnp.isfinite(r), r * r, jnp.inf))
+
+
+def _rss(theta: jax.Array, problem: _Problem) -> float:
+    return float(_rss_jit(theta, problem))
+
+
+SHININESS_SCAN = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
+
+
+@eqx.filter_jit
+def _scan_costs(problem: _Problem, starts: jax.Array) -> jax.Array:
+    nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
+
+    def cost(u: jax.Array) -> jax.Array:
+        parts = split(problem.params, u)
+        un = jnp.concatenate([parts[k] for k in nonlinear])
+        r = _separable(un, problem)[0]
+        return jnp.sum(jnp.where(jnp.isfinite(r), r * r, jnp.inf))
+
+    return jax.vmap(cost)(starts)
+
+
+def _shininess_scan(problem: _Problem, u0: jax.Array) -> jax.Array | None:
+    """``u0`` with the shininess that fits best among :data:`SHININESS_SCAN` (colors in
+    closed form for each), or None if the shininess is not free."""
+    names = [p.name for p in problem.params]
+    if "material.shininess" not in names or not problem.linear:
+        return None
+    k = names.index("material.shininess")
+    at = sum(p.size for p in problem.params[:k])
+    grid = jnp.log(jnp.asarray(SHININESS_SCAN, u0.dtype))
+    starts = jnp.tile(u0, (len(SHININESS_SCAN), 1)).at[:, at].set(grid)
+    costs = np.asarray(_scan_costs(problem, starts))
+    if not np.any(np.isfinite(costs)):
+        return None
+    return starts[int(np.argmin(costs))]
+
+
 def _solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, separable: bool):
     """The separable solve where it applies, finished by the plain solve where needed."""
     fell_back = False
     if separable:
         theta, result, steps, valid = _solve_separable(problem, u0, solver, max_steps)
         if not bool(valid):
+            # Restart from the best shininess of a coarse scan (the closed form makes each
+            # candidate cheap): a start far below the truth can lead it astray.
+            restart = _shininess_scan(problem, u0)
+            if restart is not None:
+                theta2, result2, steps2, valid2 = _solve_separable(
+                    problem, restart, solver, max_steps
+                )
+                steps = steps + steps2
+                if bool(valid2):
+                    theta, result, valid = theta2, result2, valid2
+        if not bool(valid):
+            # Finish with the plain solve from the separable result; if that does not
+            # succeed (the separable solve can wander off, e.g. to a branch without
+            # highlight from a shininess start far too low), also from the start, and
+            # keep the better.
             fell_back = True
             start = _unconstrained(problem.params, theta)
             start = jnp.where(jnp.isfinite(start), start, u0)
             theta, result, more = _solve_plain(problem, start, solver, max_steps)
             steps = steps + more
+            if not bool(result == optx.RESULTS.successful):
+                other = _solve_plain(problem, u0, solver, max_steps)
+                steps = steps + other[2]
+                if _rss(other[0], problem) < _rss(theta, problem) or bool(
+                    other[1] == optx.RESULTS.successful
+                ):
+                    theta, result = other[0], other[1]
     else:
         theta, result, steps = _solve_plain(problem, u0, solver, max_steps)
     return jax.block_until_ready((theta, result, steps, fell_back))
@@ -446,8 +519,11 @@ def _solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, separa
 # --------------------------------------------------------------------------- public
 
 
-def default_solver() -> optx.LevenbergMarquardt:
-    """Levenberg-Marquardt with tight tolerances and a QR solve of each damped step."""
+def default_solver(dtype: Any = None) -> optx.LevenbergMarquardt:
+    """Levenberg-Marquardt with a QR solve of each damped step, and tolerances that the
+    precision can reach (1e-10 relative in float64, 1e-6 in float32)."""
+    if dtype is not None and jnp.dtype(dtype) == jnp.float32:
+        return optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8, linear_solver=lx.QR())
     return optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12, linear_solver=lx.QR())
 
 
@@ -605,7 +681,7 @@ def fit(
         if v.scene.channels != first.channels:
             raise ValueError(f"views[{k}].scene.channels differs from views[0]'s")
         resolve(v.scene, [p.name for p in params])  # the names must exist in every view
-    solver = default_solver() if solver is None else solver
+    solver = default_solver(dtype) if solver is None else solver
     if not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
         raise ValueError(
             f"solver must be an optimistix least-squares solver or minimiser, got {solver!r}"
@@ -626,17 +702,17 @@ def fit(
     )
     quantum = max(p[1] for p in prepared)
     u0 = jnp.asarray(_unconstrained(params, jnp.asarray(initial(first, params), dtype)), dtype)
-    with _CompileClock() as clock:
+    with _precision(dtype), _CompileClock() as clock:
         t0 = time.perf_counter()
         theta, result, steps, fell_back = _solve(problem, u0, solver, max_steps, use_separable)
         seconds = time.perf_counter() - t0
     compile_seconds = clock.seconds
-    if compile_seconds > 0:  # first call of this problem structure: time a warm run too
-        t0 = time.perf_counter()
-        theta, result, steps, fell_back = _solve(problem, u0, solver, max_steps, use_separable)
-        seconds = time.perf_counter() - t0
-        compile_seconds = max(compile_seconds, 0.0)
-    r, J = _jacobian(theta, problem)
+    with _precision(dtype):
+        if compile_seconds > 0:  # first call of this problem structure: time a warm run
+            t0 = time.perf_counter()
+            theta, result, steps, fell_back = _solve(problem, u0, solver, max_steps, use_separable)
+            seconds = time.perf_counter() - t0
+        r, J = _jacobian(theta, problem)
     return _report(
         problem,
         views,
@@ -769,7 +845,9 @@ def uncertainty(
     bad = singular | uncertain
     inv = np.zeros(p)
     inv[~bad] = 1 / s[~bad] ** 2
-    cov = ((Vt.T * inv) @ Vt) * np.outer(scale, scale) * sigma**2
+    with np.errstate(over="ignore", invalid="ignore"):  # a fit that ran off to huge values
+        cov = ((Vt.T * inv) @ Vt) * np.outer(scale, scale) * sigma**2
+    cov[~np.isfinite(cov)] = np.inf
     err = np.sqrt(np.maximum(np.diag(cov), 0))
     owners = [q.name for q in params for _ in q.components]
     groups: list[set[str]] = []
@@ -839,7 +917,8 @@ def _report(
         s = np.zeros(p)
         Vt = np.eye(p)
     else:
-        _, s, Vt = np.linalg.svd(Js, full_matrices=False)
+        # The singular values and vectors of Js from those of its p x p QR factor.
+        _, s, Vt = np.linalg.svd(np.linalg.qr(Js, mode="r"), full_matrices=False)
     target_eps = float(np.finfo(np.asarray(problem.views[0].target).dtype).eps)
     u = uncertainty(params, s, Vt, scale, sigma, sigma_id, tolerance, target_eps)
     err, cov, corr, undetermined = u["errors"], u["covariance"], u["correlation"], u["undetermined"]

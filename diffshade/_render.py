@@ -12,6 +12,7 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._geometry import Fragments, MeshFragments, mesh_fragments, sphere_fragments
@@ -28,10 +29,41 @@ def fragments(scene: Scene) -> Fragments:
     material or lights.
     """
     if isinstance(scene.geometry, Sphere):
-        return sphere_fragments(scene)
+        return _sphere_fragments(scene)
     if hasattr(scene.geometry, "mesh"):
-        return mesh_fragments(scene)
+        key = _camera_key(scene)
+        if key is None:  # traced (inside jit or vmap): no cache
+            return mesh_fragments(scene)
+        if key not in _MESH_CACHE:
+            if len(_MESH_CACHE) >= 8:
+                _MESH_CACHE.pop(next(iter(_MESH_CACHE)))
+            _MESH_CACHE[key] = mesh_fragments(scene)
+        return _MESH_CACHE[key]
     raise ValueError(f"Scene.geometry: no renderer for {type(scene.geometry).__name__}")
+
+
+# The analytic ray cast is many small operations: compiled, it is one call.
+_sphere_fragments = eqx.filter_jit(sphere_fragments)
+
+# Rasterized meshes by geometry and camera: fitting and rendering the same mesh from the
+# same camera again reuse the fragments instead of rasterizing anew.
+_MESH_CACHE: dict[tuple, Any] = {}
+
+
+def _camera_key(scene: Scene) -> tuple | None:
+    leaves = jax.tree.leaves((scene.projection, scene.modelview))
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return None
+    values = tuple(np.asarray(x).tobytes() for x in leaves)
+    return (
+        scene.geometry,
+        scene.viewport,
+        type(scene.projection),
+        values,
+        scene.normalize,
+        scene.shade_model,
+        str(scene.dtype),
+    )
 
 
 def _sided(scene: Scene, frags: Fragments) -> tuple[Vec3, Material]:

@@ -40,10 +40,12 @@ exponent of 0, a shininess of 0): then it starts at :data:`DEFAULT_STARTS` (spec
 shininess 20, k_l 0.1, k_q 0.05, exponent 2, ...). ``start="defaults"`` starts every
 parameter that has a default there, whatever the views hold (use it when the views'
 values are placeholders, or the truth). ``starts`` adds further starting values for
-parameters (default: shininess also from 3 and 200, as a shininess far from the start
-can leave Levenberg-Marquardt on a wrong highlight width); each candidate holding such a
-parameter is fitted from every start (one at a time, the others at their start) and
-the fit with the lowest residual sum of squares is kept.
+parameters (default: shininess also from 2: a broad highlight on a saturating image can
+leave Levenberg-Marquardt from 20 on a wrong, very narrow highlight); each candidate
+holding such a parameter is fitted from every start (one at a time, the others at their
+start) and the fit with the lowest residual sum of squares is kept; with a known noise,
+a first fit whose chi-squared per residual is already within 4 standard deviations of 1
+(``chi2 / n <= 1 + 4 sqrt(2 / n)``) is kept without trying the others.
 
 **Scores.** With ``n`` residuals (covered pixels times channels, saturated ones left
 out as by :func:`diffshade.fit`), ``k`` fitted numbers (an RGB color counts 3) and RSS
@@ -57,10 +59,15 @@ the fit's (weighted) residual sum of squares:
 RSS is floored at ``n q^2``, with q the targets' quantization noise (1/255/sqrt(12) for
 8-bit images, float precision otherwise), so noise-free images do not rank exact fits
 by rounding error. BIC is the default: its penalty grows with ``n``, so a candidate with
-``m`` needless parameters wins only if fitting noise lowers chi-squared by more than
-``m ln n`` (about 8 per number at 32x32 pixels RGB; a 1 in ~1000 event for one number,
-rarer for more), while AIC's ``2`` per number lets noise win ~16% of the time for one
-extra number. A term that matters visibly raises chi-squared by far more than either.
+``m`` needless numbers wins only if fitting the noise lowers chi-squared by more than
+``m ln n`` (ln n is about 7 for a 32x32 RGB sphere, 8.4 at 64x64): for one needless
+number P(chi2_1 > 7) is under 1%, for two P(chi2_2 > 14) about 0.1% (less where the
+number sits at a bound, as a needless color at 0 does), while AIC's 2 per number lets
+the noise win P(chi2_1 > 2) = 16% of the time for one. A term that matters visibly
+raises chi-squared by far more than either penalty. Measured on ``data_synth``'s
+``nested`` preset (``experiments/model_selection.py``: 240 samples, 64x64, sigma 0.01):
+BIC picks the generating model in 240 of 240, AIC in 234 (its 6 errors add specular
+to ambient+diffuse).
 
 **Ties and failures.** The lowest score wins; scores within 1e-9 (relative) of each
 other tie, and a tie goes to the candidate with fewer fitted numbers, then to the
@@ -129,7 +136,7 @@ DEFAULT_STARTS: dict[str, float] = {
 """Starting values where the views hold a term's off value (light parameters by key,
 for every light)."""
 
-DEFAULT_EXTRA_STARTS: dict[str, tuple[float, ...]] = {"material.shininess": (3.0, 200.0)}
+DEFAULT_EXTRA_STARTS: dict[str, tuple[float, ...]] = {"material.shininess": (2.0,)}
 
 TIE = 1e-9
 
@@ -258,10 +265,10 @@ def resolve_candidates(candidates: Any, scene: Scene) -> dict[str, Candidate]:
             resolve(scene, list(given[name][0]))
         except ValueError as e:
             raise ValueError(f"{where}: {e}") from None
-    all_terms = {term_of(p) for free, _ in given.values() for p in free} - {None}
+    all_terms = {t for free, _ in given.values() for p in free if (t := term_of(p))}
     out = {}
     for name, (free, off) in given.items():
-        mine = {term_of(p) for p in free} - {None}
+        mine = {t for p in free if (t := term_of(p))}
         if off is None:
             off = tuple(sorted(all_terms - mine))
         for t in off:
@@ -423,9 +430,22 @@ def _fit_candidate(
             tries.append(
                 [View(_with_value(v.scene, name, value), v.image, v.weight) for v in prepared]
             )
-    results = [fit(t, list(c.free), noise=noise, **fit_kwargs) for t in tries]
+    results = [fit(tries[0], list(c.free), noise=noise, **fit_kwargs)]
+    for t in tries[1:]:
+        if _within_noise(results[0], noise):
+            break
+        results.append(fit(t, list(c.free), noise=noise, **fit_kwargs))
     usable = [f for f in results if _usable(f)]
     return min(usable, key=lambda f: f.rms) if usable else results[0]
+
+
+def _within_noise(f: FitResult, noise: float | None) -> bool:
+    """Whether a fit already explains the images to the known noise level (chi-squared
+    per residual within 4 standard deviations of 1), so other starts cannot do better."""
+    if noise is None or not _usable(f):
+        return False
+    n = f.residuals
+    return f.rms**2 / noise**2 <= 1.0 + 4.0 * math.sqrt(2.0 / n)
 
 
 def _usable(f: FitResult) -> bool:
@@ -435,6 +455,24 @@ def _usable(f: FitResult) -> bool:
         and f.status != "nonfinite"
         and f.residuals > 0
     )
+
+
+def _check_starts(starts: Any, scene: Scene) -> None:
+    if not isinstance(starts, Mapping):
+        raise ValueError(f"starts: expected a mapping name -> start values, got {starts!r}")
+    for name, values in starts.items():
+        try:
+            (p,) = resolve(scene, [name])
+        except ValueError as e:
+            raise ValueError(f"starts: {e}") from None
+        v = np.asarray(values, dtype=float) if isinstance(values, Sequence) else np.array([np.nan])
+        if p.kind == "position":
+            raise ValueError(f"starts[{name!r}]: extra starts are for colors and numbers only")
+        if v.ndim != 1 or not np.all(np.isfinite(v)) or np.any(v < 0):
+            raise ValueError(
+                f"starts[{name!r}]: expected a list of finite numbers >= 0 (a color's start is "
+                f"gray), got {values!r}"
+            )
 
 
 def select_model(
@@ -469,14 +507,19 @@ def select_model(
         raise ValueError(f"criterion must be one of {', '.join(CRITERIA)}, got {criterion!r}")
     if start not in ("scene", "defaults"):
         raise ValueError(f"start must be 'scene' or 'defaults', got {start!r}")
-    if noise is not None and not (isinstance(noise, int | float) and math.isfinite(noise)):
-        raise ValueError(f"noise must be a finite number > 0 or None, got {noise!r}")
-    if noise is not None and noise <= 0:
-        raise ValueError(f"noise must be a finite number > 0 or None, got {noise!r}")
+    if noise is not None:
+        try:
+            sigma = float(noise)
+        except (TypeError, ValueError):
+            sigma = math.nan
+        if not (math.isfinite(sigma) and sigma > 0) or isinstance(noise, bool):
+            raise ValueError(f"noise must be a finite number > 0 or None, got {noise!r}")
+        noise = sigma
     if "free" in fit_kwargs or "views" in fit_kwargs:
         raise ValueError("select_model: 'free' and 'views' come from the candidates")
     starts = DEFAULT_EXTRA_STARTS if starts is None else starts
     resolved = resolve_candidates(candidates, views[0].scene)
+    _check_starts(starts, views[0].scene)
     floor = _floor(views)
     fits: dict[str, FitResult] = {}
     skipped: dict[str, str] = {}
