@@ -2,7 +2,8 @@
 
 One flat namespace: scene classes (:class:`Scene`, :class:`Material`,
 :class:`Light`, ...), the forward model (:func:`render`, :func:`fragments`,
-:func:`shade`), and I/O (:func:`load_scene`, :func:`save_scene`,
+:func:`shade`), the inverse problem (:func:`fit`, :func:`fit_batch`,
+:func:`select_model`), and I/O (:func:`load_scene`, :func:`save_scene`,
 :func:`read_image`, :func:`write_image`).
 """
 
@@ -52,6 +53,10 @@ from ._scene import cast as cast
 from ._scene import lecture_diffuse as lecture_diffuse
 from ._scene import lecture_ortho as lecture_ortho
 from ._scene import lecture_scene as lecture_scene
+from ._select import NESTED as NESTED
+from ._select import Candidate as Candidate
+from ._select import Selection as Selection
+from ._select import select_model as select_model
 from ._xla import set_cpu_flags as set_cpu_flags
 
 try:
