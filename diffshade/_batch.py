@@ -9,8 +9,10 @@ Items that end early under ``vmap`` would wait for the slowest one, since a vmap
 ``while_loop`` runs until every item is done. Here the solve runs in rounds of at most
 ``round_steps`` steps; after each round the finished items leave the batch, and the
 rest (compacted, padded to a power of two so that few shapes are compiled) restart from
-where they stopped. Items whose closed-form colors do not hold (see ``_fit``) are
-finished together by the plain solve, again only those. One failing item never
+where they stopped. A separable solve that did not succeed restarts once from its
+start with the best shininess of a coarse scan (as in :func:`diffshade.fit`); items
+whose closed-form colors still do not hold (see ``_fit``) are finished together by the
+plain solve, again only those. One failing item never
 affects the others: each has its own status, and no NaN crosses items.
 """
 
@@ -40,6 +42,7 @@ from ._fit import (
     default_solver,
     plain_solve,
     separable_solve,
+    shininess_scan,
     uncertainty,
 )
 from ._params import Param, bilinear_pairs, initial, param, put, resolve, split
@@ -142,6 +145,20 @@ _solve_jit = jax.jit(
 def _solve_items(batch, arrays, u0, *, solver, max_steps, separable, plain):
     solver_arrays, solver_static = eqx.partition(solver, eqx.is_array)
     return _solve_jit(batch, arrays, u0, solver_arrays, solver_static, max_steps, separable, plain)
+
+
+def _scan_items_impl(batch, arrays, theta):
+    """Per item: ``theta`` with the best shininess of a coarse scan (colors in closed
+    form), the restart for a separable solve that failed."""
+
+    def one(a, th):
+        problem = _item_problem(batch, a)
+        return _natural(problem.params, shininess_scan(problem, _unconstrained(problem.params, th)))
+
+    return jax.vmap(one)(arrays, theta)
+
+
+_scan_items = jax.jit(_scan_items_impl)
 
 
 @eqx.filter_jit
@@ -267,7 +284,7 @@ def fit_batch(
     separable: bool | str = "auto",
     exclude_saturated: bool = True,
     max_steps: int = 256,
-    round_steps: int = 16,
+    round_steps: int = 8,
     tolerance: float = 0.1,
     dtype: Any = None,
 ) -> BatchResult:
@@ -289,7 +306,11 @@ def fit_batch(
     - ``mesh``: a ``jax.sharding.Mesh`` whose first axis the batch is sharded over
       (default: all devices; ``None`` and one device: unsharded).
 
-    See the module docstring for how early-finishing items are handled.
+    - ``round_steps``: the step budget of the first round; the items still going after
+      it continue, compacted, in a second round (see the module docstring). Most fits
+      of a well-posed item take 5-8 Gauss-Newton steps: with 8, few items hold the
+      first round longer than needed and few are left for the second
+      (``experiments/bench_batch.py``: 8 is about 15% faster than 16).
     """
     views = [
         v if isinstance(v, View) else View(*v)
@@ -443,6 +464,29 @@ def fit_batch(
             going = cd[:, STATUS_NAMES.index("nonlinear_max_steps_reached")]
             active = active[going & (spent[active] < max_steps)]
 
+    def restart(todo: np.ndarray, solver: Any) -> None:
+        """Solve items ``todo`` again from their start with the shininess of a coarse scan
+        (a shininess start far below the truth can lead the separable solve astray, as in
+        :func:`diffshade.fit`); keep the new solve where it succeeds."""
+        if not len(todo):
+            return
+        size = _bucket(len(todo), ndev)
+        rows = np.concatenate([todo, np.full(size - len(todo), todo[0])])
+        scanned = _run_sharded(
+            devices,
+            on_device,
+            lambda batch_d, args, th: _scan_items(batch_d, args, th),
+            arrays_for(rows),
+            theta0[rows],
+            dtype,
+        )[: len(todo)]
+        before = [a[todo].copy() for a in (theta, codes, valid, rss)]
+        theta[todo] = scanned
+        run(todo, solver, plain=False)  # its steps add to the items' counts either way
+        keep = ~(codes[todo, 0] & valid[todo])  # the restart did not succeed: as before
+        for a, old in zip((theta, codes, valid, rss), before, strict=True):
+            a[todo[keep]] = old[keep]
+
     with _CompileClock() as clock:
         t0 = time.perf_counter()
         everyone = np.arange(n_all)
@@ -458,6 +502,8 @@ def fit_batch(
         else:
             run(everyone, solver, plain=not use_separable)
             chosen = solver
+        if use_separable and "material.shininess" in [q.name for q in params]:
+            restart(np.flatnonzero(~codes[:, 0] | ~valid), chosen)
         if use_separable:
             # Finish the items whose closed form did not hold with the plain solve.
             run(np.flatnonzero(~valid), chosen, plain=True)

@@ -449,8 +449,20 @@ def _rss(theta: jax.Array, problem: _Problem) -> float:
 SHININESS_SCAN = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
 
 
-@eqx.filter_jit
-def _scan_costs(problem: _Problem, starts: jax.Array) -> jax.Array:
+def _scan_starts(problem: _Problem, u0: jax.Array) -> jax.Array | None:
+    """``u0`` once per shininess of :data:`SHININESS_SCAN`, or None if the shininess is not
+    free or there are no colors to solve in closed form."""
+    names = [p.name for p in problem.params]
+    if "material.shininess" not in names or not problem.linear:
+        return None
+    k = names.index("material.shininess")
+    at = sum(p.size for p in problem.params[:k])
+    grid = jnp.log(jnp.asarray(SHININESS_SCAN, u0.dtype))
+    return jnp.tile(u0, (len(SHININESS_SCAN), 1)).at[:, at].set(grid)
+
+
+def scan_costs(problem: _Problem, starts: jax.Array) -> jax.Array:
+    """The residual sum of squares of each start, its colors solved in closed form."""
     nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
 
     def cost(u: jax.Array) -> jax.Array:
@@ -462,16 +474,26 @@ def _scan_costs(problem: _Problem, starts: jax.Array) -> jax.Array:
     return jax.vmap(cost)(starts)
 
 
+def shininess_scan(problem: _Problem, u0: jax.Array) -> jax.Array:
+    """``u0`` with the shininess of :data:`SHININESS_SCAN` that fits best (traceable; ``u0``
+    itself where the scan does not apply or no candidate is finite)."""
+    starts = _scan_starts(problem, u0)
+    if starts is None:
+        return u0
+    costs = scan_costs(problem, starts)
+    best = starts[jnp.argmin(jnp.where(jnp.isfinite(costs), costs, jnp.inf))]
+    return jnp.where(jnp.any(jnp.isfinite(costs)), best, u0)
+
+
+_scan_costs = eqx.filter_jit(scan_costs)
+
+
 def _shininess_scan(problem: _Problem, u0: jax.Array) -> jax.Array | None:
     """``u0`` with the shininess that fits best among :data:`SHININESS_SCAN` (colors in
-    closed form for each), or None if the shininess is not free."""
-    names = [p.name for p in problem.params]
-    if "material.shininess" not in names or not problem.linear:
+    closed form for each), or None if the scan does not apply."""
+    starts = _scan_starts(problem, u0)
+    if starts is None:
         return None
-    k = names.index("material.shininess")
-    at = sum(p.size for p in problem.params[:k])
-    grid = jnp.log(jnp.asarray(SHININESS_SCAN, u0.dtype))
-    starts = jnp.tile(u0, (len(SHININESS_SCAN), 1)).at[:, at].set(grid)
     costs = np.asarray(_scan_costs(problem, starts))
     if not np.any(np.isfinite(costs)):
         return None
@@ -862,7 +884,8 @@ def uncertainty(
         groups.append(members)
     order = {q.name: i for i, q in enumerate(params)}
     d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
-    corr = cov / np.outer(d, d)
+    with np.errstate(over="ignore", invalid="ignore"):  # inf / inf where undetermined
+        corr = cov / np.outer(d, d)
     corr[~np.isfinite(corr)] = 0.0
     np.fill_diagonal(corr, 1.0)
     return {

@@ -34,11 +34,14 @@ def fragments(scene: Scene) -> Fragments:
         key = _camera_key(scene)
         if key is None:  # traced (inside jit or vmap): no cache
             return mesh_fragments(scene)
-        if key not in _MESH_CACHE:
-            if len(_MESH_CACHE) >= 8:
-                _MESH_CACHE.pop(next(iter(_MESH_CACHE)))
-            _MESH_CACHE[key] = mesh_fragments(scene)
-        return _MESH_CACHE[key]
+        if key in _MESH_CACHE:
+            _MESH_CACHE[key] = _MESH_CACHE.pop(key)  # most recently used last
+            return _MESH_CACHE[key]
+        frags = mesh_fragments(scene)
+        _MESH_CACHE[key] = frags
+        while len(_MESH_CACHE) > 1 and _cache_bytes() > _MESH_CACHE_BYTES:
+            _MESH_CACHE.pop(next(iter(_MESH_CACHE)))  # least recently used
+        return frags
     raise ValueError(f"Scene.geometry: no renderer for {type(scene.geometry).__name__}")
 
 
@@ -47,7 +50,14 @@ _sphere_fragments = eqx.filter_jit(sphere_fragments)
 
 # Rasterized meshes by geometry and camera: fitting and rendering the same mesh from the
 # same camera again reuse the fragments instead of rasterizing anew.
+# Least recently used entries go first once they hold more than _MESH_CACHE_BYTES (a
+# 128x128 frame's fragments take about 0.5 MB in float32, a 512x512 one about 7 MB).
 _MESH_CACHE: dict[tuple, Any] = {}
+_MESH_CACHE_BYTES = 256 * 2**20
+
+
+def _cache_bytes() -> int:
+    return sum(getattr(x, "nbytes", 0) for f in _MESH_CACHE.values() for x in jax.tree.leaves(f))
 
 
 def _camera_key(scene: Scene) -> tuple | None:

@@ -142,7 +142,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--items", type=int, default=1000)
     p.add_argument("--loop", type=int, default=50, help="single fits timed for the loop")
-    p.add_argument("--round-steps", type=int, default=16)
+    p.add_argument("--round-steps", type=int, default=8)
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()

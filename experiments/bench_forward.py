@@ -164,7 +164,13 @@ def measure_mesh(repeat: int) -> dict:
     t = time.perf_counter()
     frags = jax.block_until_ready(ds.fragments(scene))
     out["mesh_fragments_first_s"] = time.perf_counter() - t
+    # ds.fragments keeps rasterized meshes by camera; time the rasterization itself.
+    from diffshade._geometry import mesh_fragments  # noqa: PLC0415
+
     out["mesh_fragments_s"] = median_time(
+        lambda: jax.block_until_ready(mesh_fragments(scene)), max(3, repeat // 5)
+    )
+    out["mesh_fragments_cached_s"] = median_time(
         lambda: jax.block_until_ready(ds.fragments(scene)), max(3, repeat // 5)
     )
     covered = frags.compact()
@@ -255,6 +261,11 @@ def report(results: dict, size: int) -> None:
             f"    one-off fragments (rasterization)     {ms['mesh_fragments_s']:8.1f} ms   (first "
             f"call with compilation {r['mesh_fragments_first_s']:.2f} s)"
         )
+        if "mesh_fragments_cached_s" in ms:
+            print(
+                f"    ds.fragments again, same camera       "
+                f"{ms['mesh_fragments_cached_s']:8.3f} ms   (kept from the first call)"
+            )
         if "mesa_frame_s" in r:
             print(
                 f"    Mesa llvmpipe per frame               {ms['mesa_frame_s']:8.3f} ms   "

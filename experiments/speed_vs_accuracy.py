@@ -22,27 +22,26 @@ resolutions 32-512 for LM, GN and BFGS (separable), LM plain and scipy lm; (c) t
 default fit (LM, separable, float64) on glut and icosphere meshes in flat, smooth and
 phong shading, each fitted to a render of its own geometry.
 
-Answer (full run, 2-core AMD EPYC shared with other jobs, JAX 0.10.2; results in
-``results/speed_vs_accuracy/``): without noise, every Gauss-Newton-type solver (LM, GN,
-Dogleg) and BFGS/LBFGS recovers the truth to rounding (1e-13 separable, 3e-15 plain) at
-128x128 in 6-23 ms after compilation: the default fit (LM, separable, float64) in 8.4 ms,
-plain LM in 16.7 ms, scipy's least_squares with finite differences in 27-32 ms (3.8x the
-default); NonlinearCG needs 127 ms separable and does not converge in 256 steps plain
-(error 6e-3); Adam takes 134-182 ms to 2e-8. float32 stops at an error of 1.3e-5 and is
-hardly faster (5-9 ms separable); GN and Adam in float32 never meet the default tolerances
-and run to the step limit (342 ms, 1-2 s). Noise-free, the Pareto front is one point
-(separable BFGS at 32x32, float64, 1.2 ms, 1e-13; every separable solver at 32x32 is within
-the timing noise of it): resolution buys nothing without noise. With noise 0.01 the error
-is statistical and falls as 1/side (slope -0.99, from 1.1e-2 at 32x32 to 7.3e-4 at
-512x512); the front is the fastest separable solver at each size, mostly GN: 1.2 ms
-(32x32, 1.1e-2), 2.7 ms (64, 5.3e-3), 6.0 ms (128 in float32, 3.1e-3), 33 ms (256,
-1.7e-3), 108 ms (512, 7.3e-4). Meshes in flat, smooth or phong shading solve in the same
-6-10 ms as the analytic sphere, but every ds.fit call rasterizes the mesh again (135-956
-ms per call for icospheres 2-4). Compilation costs 1.4-6.3 s per new structure, and a
-whole ds.fit call on the sphere takes 61 ms, 7x its solve (geometry stage, Jacobian and
-SVD outside the solve). float32 fits run with ``jax_enable_x64`` off (``jax.enable_x64
-(False)`` around the call): with it on, ``ds.fit(dtype=float32)`` raises for LM, Dogleg and
-LBFGS.
+Answer (full run, 2-core AMD EPYC shared with other jobs, JAX 0.10.2; results and the
+numbers behind these in ``results/speed_vs_accuracy/findings.md``): without noise, every
+Gauss-Newton-type solver (LM, GN, Dogleg) and BFGS/LBFGS recovers the truth to rounding
+(1e-13 separable, 3e-16 plain) at 128x128 in 7-22 ms after compilation: the default fit
+(LM, separable, float64) in about 9 ms, plain LM in about 16 ms, scipy's least_squares
+with finite differences in 27-32 ms (about 3.6x the default); NonlinearCG needs 117 ms
+separable and does not converge in 256 steps plain (error 6e-3); Adam takes 133-177 ms to
+2e-8. float32 stops at an error of 2e-5 and is hardly faster (5-8 ms separable); GN plain
+and Adam in float32 never meet the tolerances and run to the step limit. Noise-free, the
+Pareto front is one point (separable BFGS at 32x32, float64, 1.1 ms, 1e-13; every
+separable solver at 32x32 is within the timing noise of it): resolution buys nothing
+without noise. With noise 0.01 the error is statistical and falls as 1/side (slope
+-0.99, from 1.1e-2 at 32x32 to 7.3e-4 at 512x512); the front is the fastest separable
+solver at each size, mostly GN: 1.2 ms (32x32, 1.1e-2), 2.8 ms (64, 5.3e-3), 5.5 ms (128
+in float32, 3.1e-3), 29 ms (256, 1.7e-3), 91 ms (512, 7.3e-4). Meshes in flat, smooth or
+phong shading solve in the same 6-9 ms as the analytic sphere, and a whole ds.fit call
+takes about 30 ms on either (geometry stage, Jacobian and SVD outside the solve;
+``ds.fragments`` keeps a rasterized mesh per camera, so only the first call rasterizes).
+Compilation costs 1-3.5 s per new structure. float32 fits run with ``jax_enable_x64``
+off (``jax.enable_x64(False)`` around the call), as a float32 user would run them.
 
 Run:  ``python experiments/speed_vs_accuracy.py [--out DIR] [--seed N] [--size 128]
 [--sizes 32,64,128,256,512] [--solvers lm,gn,...,scipy] [--noise 0.01] [--repeat 5]
@@ -640,8 +639,10 @@ def _headlines(rows: list[dict], meta: dict) -> list[str]:
         worst = max(mesh, key=lambda r: r["call_ms"])
         out.append(
             f"- Meshes solve as fast as the sphere ({min(r['time_ms'] for r in mesh):.1f}-"
-            f"{max(r['time_ms'] for r in mesh):.1f} ms) but every ds.fit call rasterizes "
-            f"again: {worst['label']} takes {worst['call_ms']:.0f} ms per call."
+            f"{max(r['time_ms'] for r in mesh):.1f} ms); a whole ds.fit call on a mesh takes "
+            f"{min(r['call_ms'] for r in mesh):.0f}-{worst['call_ms']:.0f} ms (worst: "
+            f"{worst['label']}; ds.fragments keeps the rasterized mesh per camera, so only "
+            "the first call rasterizes)."
         )
     out.append("")
     return out

@@ -32,27 +32,28 @@ growth 2, shrink 0.1; LM with rtol 1e-6 / atol 1e-8; against LM, GN and Dogleg i
 base grid) and float32 against float64.
 
 Answer (full run, 2-core AMD EPYC shared with other jobs, JAX 0.10.2; 203 items, 4022
-fits in 11 min; results in ``results/stability/``): the default fit (LM, separable)
-succeeds in 93% of the grid fits and plain LM in 100% but one (start factor 100). The
-separable solve's one weakness is a shininess start far below the truth: from 30x or 100x
-too low every separable solver but Adam fails (0/12: LM reaches the step limit on the
-specular-free branch, GN and Dogleg stop singular, BFGS in a wrong minimum), from above
-all succeed (4/4). Plain solves fail from a start factor of 3 (GN: NaN, divergence,
-singular; 77% overall), 5 (Dogleg), 10 (BFGS, Adam; BFGS by wrong minima); and at light
-intensity 5-10x (55-68% of the covered pixels saturated: GN, Dogleg, BFGS, Adam plain; LM
-is unaffected), at shininess 1e4 (and 3000 for Adam plain) and with the light 170 degrees
-behind (GN, Adam plain). Noise up to sigma 0.05 breaks no float64 fit (every parameter
-within 5 standard errors). A shininess-1000 highlight needs 32-64 px images: at 16x16
-most fits end undetermined or stalled. Remedies on the start, shininess and light grids:
-multi-start (fit_batch, K=4) fixes every failure (separable 91% -> 100%, plain 99% ->
-100%), at about 20x the time per fit; coarse-to-fine helps the separable LM a little (91%
--> 95%, 5 of the 12 low starts), does nothing for plain LM and hurts GN (71% -> 65%);
-damping: a cautious trust region and rtol 1e-6 change nothing for LM, IndirectLM is worse
-(99% -> 95%, wrong minima at shininess 1e4), undamped GN is worst and Dogleg in between;
-float32 costs robustness: LM separable 92% -> 82% (shininess >= 1000 and light 170
-undetermined at float32 precision), LM plain 99% -> 84%, GN plain 76% -> 8%, where 93 of
-the failures are accurate fits that hit the step limit because the default tolerances
-(rtol 1e-10, atol 1e-12) are below float32's resolution.
+fits in 7.6 min; the numbers in ``results/stability/findings.md``): the separable solves
+are the robust ones. LM, GN and Dogleg separable succeed in 99-100% of the 203 grid items
+(starts 1.1x to 100x off on either side, noise up to 0.05, shininess 1 to 1e4, the light
+up to 170 degrees from the viewer, up to 10x over-exposure, 16 to 256 px); their only
+failures are a shininess-1000 highlight on a 16x16 image (a few pixels: the fit ends
+undetermined). A separable solve that fails restarts from a coarse shininess scan (ds.fit
+and fit_batch alike), which is what makes starts 30x-100x below the truth succeed
+(12/12). BFGS separable fails at shininess 1e4, 10x saturation and tiny highlights (94%),
+Adam separable reaches the step limit 3 times (99%). The plain solves (all 7 numbers by
+the solver) fail first: GN from a start factor of 3 (NaN, divergence, singular; 77%
+overall), Dogleg from 5 (87%), BFGS from 10 (wrong minima, 89%), Adam plain from 10 and
+at 3x saturation (87%); plain LM only at factor 100 (1 of 203). Noise up to sigma 0.05
+breaks no float64 fit (every parameter within 5 standard errors). Remedies, on the start,
+shininess and light grids with the same draws: multi-start (fit_batch, K=4) fixes the
+last plain-LM failure (99% -> 100%; separable K=1 is already 100%); coarse-to-fine fixes
+nothing (separable and plain LM unchanged, GN plain 71% -> 65%, BFGS plain 5 fixed and 5
+broken); damping: a cautious trust region and rtol 1e-6 change nothing for LM,
+IndirectLM plain is worse (99% -> 95%, wrong minima at shininess 1e4); float32 costs
+robustness: LM separable 100% -> 88% and LM plain 99% -> 84% (shininess >= 1000 and the
+light at 170 degrees undetermined at float32 precision), GN plain 76% -> 9%, where most
+failures are accurate fits that hit the step limit because the tolerances (rtol 1e-10,
+atol 1e-12) are below float32's resolution.
 
 Run:  ``python experiments/stability.py [--out DIR] [--seed N] [--size 64]
 [--sizes 16,32,64,128,256] [--solvers lm,gn,dogleg,bfgs,adam] [--draws N] [--quick]

@@ -5,6 +5,8 @@ Set before JAX starts its backend (nothing has computed yet when pytest imports 
 
 import os
 
+import pytest
+
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import jax  # noqa: E402
@@ -13,3 +15,26 @@ import diffshade as ds  # noqa: E402
 
 ds.set_cpu_flags()
 jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture(scope="session")
+def quick_experiments(tmp_path_factory):
+    """The fitting experiments' ``--quick`` runs, started together at first use (two cores
+    run four compile-bound processes in about half the time of one after another); each
+    test waits for its own."""
+    from tests.experiment_runs import Started
+
+    root = tmp_path_factory.mktemp("quick_experiments")
+    runs = {
+        "speed_vs_accuracy": Started("speed_vs_accuracy.py", root / "sva", "--seed", "1"),
+        "stability": Started("stability.py", root / "stability", "--seed", "1"),
+        "model_selection": Started(
+            "model_selection.py", root / "ms", "--seed", "0", "--data", str(root / "ms_data")
+        ),
+        "identifiability": Started("identifiability.py", root / "idf", "--seed", "1"),
+    }
+    yield runs
+    for run in runs.values():
+        if run.process.poll() is None:
+            run.process.kill()
+            run.process.communicate()

@@ -112,8 +112,7 @@ def test_two_jax_distributed_processes_agree(singles):
     check_items(results[0]["values"], results[0]["determined"], results[0]["status"], singles)
 
 
-def test_multi_start_rescues_a_bad_start():
-    """From shininess 0.01 a single start lands in a wrong minimum; 6 starts find it."""
+def _bad_start_problem():
     truth = ds.Scene(
         viewport=ds.Viewport(40, 40),
         geometry=ds.Sphere(),
@@ -127,12 +126,30 @@ def test_multi_start_rescues_a_bad_start():
         lights=truth.lights,
         material=ds.Material(diffuse=0.5, specular=0.5, shininess=0.01),
     )
-    one = ds.fit_batch([(bad, img)], FREE)
-    many = ds.fit_batch([(bad, img)], FREE, starts=6, seed=1)
-    want = np.array([0.5, 0.4, 0.3, 0.6, 0.6, 0.6, 25.0])
+    return bad, img, np.array([0.5, 0.4, 0.3, 0.6, 0.6, 0.6, 25.0])
+
+
+def test_multi_start_rescues_a_bad_start():
+    """From shininess 0.01 a single plain start ends far off; 6 starts find the truth."""
+    bad, img, want = _bad_start_problem()
+    one = ds.fit_batch([(bad, img)], FREE, separable=False)
+    many = ds.fit_batch([(bad, img)], FREE, starts=6, seed=1, separable=False)
     assert np.max(np.abs(one.values[0] / want - 1)) > 1e-3
+    assert one.status[0] != "successful"
     np.testing.assert_allclose(many.values[0], want, rtol=1e-6)
     assert many.start[0] != 0
+
+
+def test_separable_batch_restarts_from_a_shininess_scan():
+    """The same start with the separable solve: the shininess scan restart finds the truth
+    (as ds.fit does), and the items' starts factor 30 and 100 off on either side too."""
+    bad, img, want = _bad_start_problem()
+    overrides = {
+        "material.shininess": np.array([[0.01], [25 / 30], [25 / 100], [25 * 30], [25 * 100]]),
+    }
+    r = ds.fit_batch([(bad, np.repeat(img, 5, axis=0))], FREE, overrides=overrides)
+    assert r.status == ["successful"] * 5
+    np.testing.assert_allclose(r.values, np.tile(want, (5, 1)), rtol=1e-6)
 
 
 def test_batch_input_errors():

@@ -8,63 +8,12 @@ temporary folder.
 
 from __future__ import annotations
 
-import csv
 import json
 import math
-import os
-import subprocess
-import sys
 from pathlib import Path
 
-import numpy as np
-
 import diffshade as ds
-
-REPO = Path(__file__).resolve().parent.parent
-EXPERIMENTS = REPO / "experiments"
-
-
-def _run(script: str, out: Path, *args: str) -> subprocess.CompletedProcess:
-    env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)  # the script sets diffshade's own flags
-    r = subprocess.run(
-        [sys.executable, str(EXPERIMENTS / script), "--quick", "--out", str(out), *args],
-        capture_output=True,
-        text=True,
-        timeout=400,
-        env=env,
-        cwd=REPO,
-    )
-    assert r.returncode == 0, f"{script} exited {r.returncode}:\n{r.stdout}\n{r.stderr}"
-    return r
-
-
-def _import(name: str):
-    sys.path.insert(0, str(EXPERIMENTS))
-    try:
-        return __import__(name)
-    finally:
-        sys.path.remove(str(EXPERIMENTS))
-
-
-def _csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
-    with path.open(newline="") as f:
-        reader = csv.DictReader(f)
-        rows = list(reader)
-        return list(reader.fieldnames or []), rows
-
-
-def _png(path: Path, min_size: tuple[int, int]) -> None:
-    assert 0 < path.stat().st_size < 300_000, path
-    img = ds.read_image(path)
-    assert img.ndim == 3 and img.shape[0] >= min_size[0] and img.shape[1] >= min_size[1]
-    assert np.all(np.isfinite(img)) and float(img.std()) > 0.01  # not a blank canvas
-
-
-def _finite(value: str) -> float:
-    x = float(value)
-    assert math.isfinite(x), value
-    return x
+from tests.experiment_runs import check_png, finite, import_script, read_csv, run_script
 
 
 def _meta(path: Path, seed: int) -> dict:
@@ -79,27 +28,28 @@ def _meta(path: Path, seed: int) -> dict:
     return meta
 
 
-def test_speed_vs_accuracy_quick(tmp_path):
-    r = _run("speed_vs_accuracy.py", tmp_path, "--seed", "1")
-    sva = _import("speed_vs_accuracy")
+def test_speed_vs_accuracy_quick(quick_experiments):
+    run = quick_experiments["speed_vs_accuracy"]
+    r, tmp_path = run.result(), run.out
+    sva = import_script("speed_vs_accuracy")
     q = sva.QUICK
     configs = sva.design(q["size"], q["sizes"], q["solvers"], q["res_solvers"], q["geometries"])
     meta = _meta(tmp_path / f"{sva.NAME}.json", 1)
     assert meta["noise_levels"] == [0.0, 0.01]
     assert meta["configurations"] == len(configs)
 
-    columns, rows = _csv(tmp_path / f"{sva.NAME}.csv")
+    columns, rows = read_csv(tmp_path / f"{sva.NAME}.csv")
     assert columns == sva.COLUMNS
     assert len(rows) == 2 * len(configs) == meta["rows"]
     assert {(row["label"], float(row["noise"])) for row in rows} == {
         (c["label"], n) for c in configs for n in (0.0, 0.01)
     }
     for row in rows:
-        assert _finite(row["time_ms"]) > 0 and _finite(row["time_min_ms"]) > 0
-        assert _finite(row["time_min_ms"]) <= _finite(row["time_ms"])
-        assert _finite(row["compile_s"]) >= 0 and _finite(row["call_ms"]) > 0
-        assert 0 <= _finite(row["error_min"]) <= _finite(row["error"]) <= _finite(row["error_max"])
-        assert 0 <= _finite(row["converged_frac"]) <= 1
+        assert finite(row["time_ms"]) > 0 and finite(row["time_min_ms"]) > 0
+        assert finite(row["time_min_ms"]) <= finite(row["time_ms"])
+        assert finite(row["compile_s"]) >= 0 and finite(row["call_ms"]) > 0
+        assert 0 <= finite(row["error_min"]) <= finite(row["error"]) <= finite(row["error_max"])
+        assert 0 <= finite(row["converged_frac"]) <= 1
         assert int(row["repeats"]) == q["repeat"]
         err = float(row["error"])
         if float(row["noise"]) == 0:  # noise-free: the truth, to the working precision
@@ -109,7 +59,7 @@ def test_speed_vs_accuracy_quick(tmp_path):
     diffshade_rows = [row for row in rows if not row["solver"].startswith("scipy")]
     assert all(float(row["compile_s"]) > 0 for row in diffshade_rows if row["noise"] == "0")
 
-    columns, front = _csv(tmp_path / "pareto_front.csv")
+    columns, front = read_csv(tmp_path / "pareto_front.csv")
     assert columns == sva.FRONT_COLUMNS
     for noise in ("0", "0.01"):
         pts = [f for f in front if f["noise"] == noise]
@@ -129,19 +79,20 @@ def test_speed_vs_accuracy_quick(tmp_path):
                     ), (row["label"], f["label"])
     findings = (tmp_path / "findings.md").read_text()
     assert "## Pareto front, noise-free target" in findings and findings in r.stdout + "\n"
-    _png(tmp_path / f"{sva.NAME}.png", (500, 1000))
+    check_png(tmp_path / f"{sva.NAME}.png", (500, 1000), max_bytes=300_000)
 
     # The plot step alone redraws from the data.
     (tmp_path / f"{sva.NAME}.png").unlink()
     (tmp_path / "findings.md").unlink()
-    _run("speed_vs_accuracy.py", tmp_path, "--plot-only")
-    _png(tmp_path / f"{sva.NAME}.png", (500, 1000))
+    run_script("speed_vs_accuracy.py", tmp_path, "--plot-only")
+    check_png(tmp_path / f"{sva.NAME}.png", (500, 1000), max_bytes=300_000)
     assert (tmp_path / "findings.md").read_text() == findings
 
 
-def test_stability_quick(tmp_path):
-    r = _run("stability.py", tmp_path, "--seed", "1")
-    st = _import("stability")
+def test_stability_quick(quick_experiments):
+    run = quick_experiments["stability"]
+    r, tmp_path = run.result(), run.out
+    st = import_script("stability")
     meta = _meta(tmp_path / f"{st.NAME}.json", 1)
     assert set(meta["grids"]) == set(st.GRIDS)
     assert meta["outcomes"] == list(st.OUTCOMES)
@@ -157,7 +108,7 @@ def test_stability_quick(tmp_path):
         "float32",
     }
 
-    columns, fits = _csv(tmp_path / "fits.csv")
+    columns, fits = read_csv(tmp_path / "fits.csv")
     assert columns == st.FIT_COLUMNS
     expected = sum(
         sum(1 for it in items if m["grids"] is None or it["grid"] in m["grids"]) for m in methods
@@ -168,9 +119,9 @@ def test_stability_quick(tmp_path):
         assert int(f["success"]) == (f["outcome"] == "success")
         assert f["status"] in ds._fit.STATUS_NAMES
         for c in ("rms", "rms_truth", "rms_start", "seconds", "saturated_frac"):
-            assert _finite(f[c]) >= 0, (c, f)
+            assert finite(f[c]) >= 0, (c, f)
         if f["outcome"] != "nan":
-            assert _finite(f["error"]) >= 0 and _finite(f["err_tol"]) >= 0
+            assert finite(f["error"]) >= 0 and finite(f["err_tol"]) >= 0
         if f["outcome"] == "success":
             assert float(f["err_tol"]) <= 1 and f["status"] == "successful"
     # The default fit recovers the truth from an easy start, noise-free.
@@ -180,18 +131,18 @@ def test_stability_quick(tmp_path):
     assert easy and all(f["outcome"] == "success" for f in easy)
     assert all(float(f["error"]) < 1e-8 for f in easy)
 
-    columns, success = _csv(tmp_path / "success.csv")
+    columns, success = read_csv(tmp_path / "success.csv")
     assert columns == st.SUCCESS_COLUMNS
     cells = {(f["method"], f["grid"], float(f["x"])) for f in fits}
     assert len(success) == len(cells)
     for s in success:
         n = int(s["n"])
         assert sum(int(s[o]) for o in st.OUTCOMES) == n > 0
-        assert math.isclose(_finite(s["success_rate"]), int(s["success"]) / n, rel_tol=1e-5)
-    columns, modes = _csv(tmp_path / "failure_modes.csv")
+        assert math.isclose(finite(s["success_rate"]), int(s["success"]) / n, rel_tol=1e-5)
+    columns, modes = read_csv(tmp_path / "failure_modes.csv")
     assert columns == st.MODE_COLUMNS
     assert {m["method"] for m in modes if m["grid"] == "all"} == {m["label"] for m in methods}
-    columns, bounds = _csv(tmp_path / "boundaries.csv")
+    columns, bounds = read_csv(tmp_path / "boundaries.csv")
     assert columns == st.BOUNDARY_COLUMNS and len(bounds) == len({c[:2] for c in cells})
 
     findings = (tmp_path / "findings.md").read_text()
@@ -202,11 +153,11 @@ def test_stability_quick(tmp_path):
         ("failure_modes.png", (150, 500)),
         ("remedies.png", (300, 600)),
     ):
-        _png(tmp_path / name, size)
+        check_png(tmp_path / name, size, max_bytes=300_000)
 
     for name in ("heatmaps.png", "failure_modes.png", "remedies.png"):
         (tmp_path / name).unlink()
-    _run("stability.py", tmp_path, "--plot-only")
+    run_script("stability.py", tmp_path, "--plot-only")
     for name in ("heatmaps.png", "failure_modes.png", "remedies.png"):
         assert (tmp_path / name).stat().st_size > 0
     assert (tmp_path / "findings.md").read_text() == findings

@@ -8,13 +8,8 @@ where a missing Mesa is a failure.
 
 from __future__ import annotations
 
-import csv
 import json
-import math
 import os
-import subprocess
-import sys
-from pathlib import Path
 
 from tests.gl import reference  # before anything imports OpenGL
 
@@ -23,45 +18,7 @@ import numpy as np
 import pytest
 
 import diffshade as ds
-
-REPO = Path(__file__).resolve().parent.parent
-EXPERIMENTS = REPO / "experiments"
-
-
-def _run(script: str, out: Path, *args: str) -> subprocess.CompletedProcess:
-    env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)  # the script sets diffshade's own flags
-    r = subprocess.run(
-        [sys.executable, str(EXPERIMENTS / script), "--quick", "--out", str(out), *args],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env=env,
-        cwd=REPO,
-    )
-    assert r.returncode == 0, f"{script} exited {r.returncode}:\n{r.stdout}\n{r.stderr}"
-    return r
-
-
-def _csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
-    with path.open(newline="") as f:
-        reader = csv.DictReader(f)
-        rows = list(reader)
-        return list(reader.fieldnames or []), rows
-
-
-def _png(path: Path, min_size: tuple[int, int]) -> np.ndarray:
-    assert path.stat().st_size > 0
-    img = ds.read_image(path)
-    assert img.ndim == 3 and img.shape[0] >= min_size[0] and img.shape[1] >= min_size[1]
-    assert np.all(np.isfinite(img)) and float(img.std()) > 0.01  # not a blank canvas
-    return img
-
-
-def _finite(value: str) -> float:
-    x = float(value)
-    assert math.isfinite(x), value
-    return x
+from tests.experiment_runs import check_png, finite, import_script, read_csv, run_script
 
 
 def _need_mesa() -> None:
@@ -73,14 +30,10 @@ def _need_mesa() -> None:
 
 
 def test_forward_accuracy_quick(tmp_path):
-    r = _run("forward_accuracy.py", tmp_path, "--seed", "1")
-    sys.path.insert(0, str(EXPERIMENTS))
-    try:
-        import forward_accuracy as fa  # noqa: PLC0415
-    finally:
-        sys.path.remove(str(EXPERIMENTS))
+    r = run_script("forward_accuracy.py", tmp_path, "--seed", "1")
+    fa = import_script("forward_accuracy")
 
-    columns, rows = _csv(tmp_path / "forward_accuracy.csv")
+    columns, rows = read_csv(tmp_path / "forward_accuracy.csv")
     assert columns == fa.COLUMNS
     n_meshes = len(fa.QUICK_GLUT) + len(fa.QUICK_ICO)
     assert len(rows) == 1 + n_meshes * len(fa.SHADE_MODELS)
@@ -92,8 +45,8 @@ def test_forward_accuracy_quick(tmp_path):
     for row in rows:
         assert int(row["size"]) == 64
         for c in ("rms_levels", "max_levels", "shade_ms", "fragments_ms", "compile_ms"):
-            assert _finite(row[c]) >= 0, (c, row)
-        assert _finite(row["shade_ms"]) > 0
+            assert finite(row[c]) >= 0, (c, row)
+        assert finite(row["shade_ms"]) > 0
         assert int(row["repeats"]) >= 5
     for m in meshes:
         rms, mx = float(m["rms_levels"]), float(m["max_levels"])
@@ -120,32 +73,28 @@ def test_forward_accuracy_quick(tmp_path):
     conclusion = (tmp_path / "conclusion.md").read_text().strip()
     assert conclusion == meta["conclusion"] and "RMS" in conclusion
     assert conclusion in r.stdout
-    _png(tmp_path / "forward_accuracy.png", (400, 600))
+    check_png(tmp_path / "forward_accuracy.png", (400, 600))
 
     # The plot step alone redraws from the CSV.
     (tmp_path / "forward_accuracy.png").unlink()
-    _run("forward_accuracy.py", tmp_path, "--plot-only")
-    _png(tmp_path / "forward_accuracy.png", (400, 600))
+    run_script("forward_accuracy.py", tmp_path, "--plot-only")
+    check_png(tmp_path / "forward_accuracy.png", (400, 600))
 
 
 def test_lecture_example_quick(tmp_path):
     _need_mesa()
-    r = _run("lecture_example.py", tmp_path)
-    sys.path.insert(0, str(EXPERIMENTS))
-    try:
-        import lecture_example as le  # noqa: PLC0415
-    finally:
-        sys.path.remove(str(EXPERIMENTS))
+    r = run_script("lecture_example.py", tmp_path)
+    le = import_script("lecture_example")
     clicks = le.QUICK_CLICKS
     assert "GL_COLOR_MATERIAL" in r.stdout
 
-    columns, rows = _csv(tmp_path / "lecture_example.csv")
+    columns, rows = read_csv(tmp_path / "lecture_example.csv")
     assert columns == le.COLUMNS
     assert len(rows) == len(clicks) + 1
     for k, row in enumerate(rows):
         assert int(row["frame"]) == k and row["clicks"] == clicks[:k]
         for c in le.COLUMNS[2:]:
-            _finite(row[c])
+            finite(row[c])
         diffuse = ds.lecture_diffuse(clicks[:k])
         got = [float(row[f"diffuse_{c}"]) for c in "rgb"]
         gl = [float(row[f"gl_diffuse_{c}"]) for c in "rgb"]
@@ -177,7 +126,7 @@ def test_lecture_example_quick(tmp_path):
     raw = tmp_path / "raw"
     for k in range(len(clicks) + 1):
         for who in ("opengl", "diffshade"):
-            assert _png(raw / f"{who}_{k}.png", (500, 500)).shape == (500, 500, 3)
-    sheet = _png(tmp_path / "lecture_example.png", (300, 400))
+            assert check_png(raw / f"{who}_{k}.png", (500, 500)).shape == (500, 500, 3)
+    sheet = check_png(tmp_path / "lecture_example.png", (300, 400))
     assert sheet.shape[0] > sheet.shape[1]  # one row per frame (plus the 'spec' row)
     assert (tmp_path / "lecture_example.png").stat().st_size < 500_000

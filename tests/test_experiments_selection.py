@@ -7,64 +7,12 @@ temporary folder; the plot step alone (``--plot-only``) redraws from the data.
 
 from __future__ import annotations
 
-import csv
 import json
-import math
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 
-import diffshade as ds
-
-REPO = Path(__file__).resolve().parent.parent
-EXPERIMENTS = REPO / "experiments"
-
-
-def _run(script: str, out: Path, *args: str) -> subprocess.CompletedProcess:
-    env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)  # the script sets diffshade's own flags
-    r = subprocess.run(
-        [sys.executable, str(EXPERIMENTS / script), "--out", str(out), *args],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env=env,
-        cwd=REPO,
-    )
-    assert r.returncode == 0, f"{script} exited {r.returncode}:\n{r.stdout}\n{r.stderr}"
-    return r
-
-
-def _module(name: str):
-    sys.path.insert(0, str(EXPERIMENTS))
-    try:
-        return __import__(name)
-    finally:
-        sys.path.remove(str(EXPERIMENTS))
-
-
-def _csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
-    with path.open(newline="") as f:
-        reader = csv.DictReader(f)
-        rows = list(reader)
-        return list(reader.fieldnames or []), rows
-
-
-def _finite(value: str) -> float:
-    x = float(value)
-    assert math.isfinite(x), value
-    return x
-
-
-def _png(path: Path, min_size: tuple[int, int]) -> None:
-    assert path.stat().st_size > 0
-    img = ds.read_image(path)
-    assert img.ndim == 3 and img.shape[0] >= min_size[0] and img.shape[1] >= min_size[1]
-    assert np.all(np.isfinite(img)) and float(img.std()) > 0.01  # not a blank canvas
-    assert path.stat().st_size < 500_000
+from tests.experiment_runs import check_png, finite, import_script, read_csv, run_script
 
 
 def _meta(path: Path) -> dict:
@@ -77,13 +25,13 @@ def _meta(path: Path) -> dict:
     return meta
 
 
-def test_model_selection_quick(tmp_path):
-    ms = _module("model_selection")
-    out, data = tmp_path / "out", tmp_path / "data"
-    r = _run("model_selection.py", out, "--quick", "--seed", "0", "--data", str(data))
+def test_model_selection_quick(quick_experiments):
+    ms = import_script("model_selection")
+    run = quick_experiments["model_selection"]
+    r, out, data = run.result(), run.out, run.out.parent / "ms_data"
     assert "chose the generating model" in r.stdout
 
-    columns, rows = _csv(out / "selection.csv")
+    columns, rows = read_csv(out / "selection.csv")
     assert columns == ms.COLUMNS
     assert len(rows) == 4 and (data / "manifest.json").exists()
     assert sorted(int(row["true_index"]) for row in rows) == [0, 1, 2, 3]
@@ -94,20 +42,20 @@ def test_model_selection_quick(tmp_path):
         assert row["cone"] == ("true" if "spot" in row["true_model"] else "hypothesized")
         assert float(row["spot_cutoff"]) in ms.CUTOFFS
         for i in range(4):
-            assert _finite(row[f"chi2_m{i}"]) > 0 and _finite(row[f"score_m{i}"])
+            assert finite(row[f"chi2_m{i}"]) > 0 and finite(row[f"score_m{i}"])
             assert int(row[f"k_m{i}"]) == (6, 10, 12, 13)[i]
         # every candidate but the largest scored: its chi2 only falls as terms are added,
         # up to the true model (the spot candidate on a made-up cone is worse, not better)
         true = int(row["true_index"])
         chi2 = [float(row[f"chi2_m{i}"]) for i in range(4)]
         assert all(chi2[i] > chi2[true] for i in range(true))
-        assert _finite(row["select_s"]) > 0 and _finite(row["compile_s"]) >= 0
+        assert finite(row["select_s"]) > 0 and finite(row["compile_s"]) >= 0
         assert (row["reason"] == "") == (row["correct"] == "1")
 
-    columns, errors = _csv(out / "param_errors.csv")
+    columns, errors = read_csv(out / "param_errors.csv")
     assert columns == ms.ERROR_COLUMNS and errors
     for e in errors:
-        assert _finite(e["rel_error"]) >= 0 and _finite(e["truth"]) > 0
+        assert finite(e["rel_error"]) >= 0 and finite(e["truth"]) > 0
         assert int(e["fitted_index"]) >= int(e["true_index"])
 
     meta = _meta(out / "model_selection.json")
@@ -130,28 +78,29 @@ def test_model_selection_quick(tmp_path):
     findings = (out / "findings.md").read_text()
     assert findings.strip() == meta["findings"] and "chose the generating model" in findings
     for name in ("confusion.png", "param_error.png"):
-        _png(out / name, (300, 500))
+        check_png(out / name, (300, 500))
 
     for name in ("confusion.png", "param_error.png"):
         (out / name).unlink()
-    _run("model_selection.py", out, "--plot-only")
+    run_script("model_selection.py", out, "--plot-only", quick=False)
     for name in ("confusion.png", "param_error.png"):
-        _png(out / name, (300, 500))
+        check_png(out / name, (300, 500))
 
 
-def test_identifiability_quick(tmp_path):
-    idf = _module("identifiability")
-    r = _run("identifiability.py", tmp_path, "--quick", "--seed", "1")
+def test_identifiability_quick(quick_experiments):
+    idf = import_script("identifiability")
+    run = quick_experiments["identifiability"]
+    r, tmp_path = run.result(), run.out
     assert "Smallest number of views" in r.stdout
 
-    columns, params = _csv(tmp_path / "parameters.csv")
+    columns, params = read_csv(tmp_path / "parameters.csv")
     assert columns == idf.PARAM_COLUMNS
     counts = (1, 2, 3)
     assert len(params) == 2 * len(counts) * len(idf.NOISES) * len(idf.FREE)
     for p in params:
         assert p["parameter"] in idf.FREE and int(p["views"]) in counts
         assert float(p["noise"]) in idf.NOISES
-        assert _finite(p["truth"]) > 0 and _finite(p["fit_rel_error"]) >= 0
+        assert finite(p["truth"]) > 0 and finite(p["fit_rel_error"]) >= 0
         assert p["rel_stderr"] == "" or float(p["rel_stderr"]) > 0  # "": infinite
     # One image leaves k_l, k_q to ds.fit's verdict "undetermined" at sigma 0.01;
     # three distances pin them better than one (relative stderr falls).
@@ -162,15 +111,15 @@ def test_identifiability_quick(tmp_path):
         by["distances", 1, 0.01, att]["rel_stderr"]
     )
 
-    columns, fits = _csv(tmp_path / "fits.csv")
+    columns, fits = read_csv(tmp_path / "fits.csv")
     assert columns == idf.FIT_COLUMNS
     assert len(fits) == 2 * 2 * len(counts) * len(idf.NOISES)
     for f in fits:
         assert f["at"] in ("truth", "noisy") and int(f["rank"]) <= 12
-        assert _finite(f["condition_number"]) >= 1
+        assert finite(f["condition_number"]) >= 1
         json.loads(f["undetermined"])
 
-    columns, ambig = _csv(tmp_path / "ambiguities.csv")
+    columns, ambig = read_csv(tmp_path / "ambiguities.csv")
     assert columns == idf.AMBIGUITY_COLUMNS and len(ambig) == 2 * 2
     for a in ambig:
         assert json.loads(a["undetermined"]), a  # never determined
@@ -178,9 +127,9 @@ def test_identifiability_quick(tmp_path):
     albedo = [a for a in ambig if a["case"] == "light color vs albedo"]
     assert all("only their product" in a["report"] for a in albedo)
 
-    columns, calib = _csv(tmp_path / "calibration.csv")
+    columns, calib = read_csv(tmp_path / "calibration.csv")
     assert columns == idf.CALIBRATION_COLUMNS and len(calib) == 2 * len(idf.FREE)
-    columns, smallest = _csv(tmp_path / "smallest_views.csv")
+    columns, smallest = read_csv(tmp_path / "smallest_views.csv")
     assert columns == idf.SMALLEST_COLUMNS and len(smallest) == 2 * len(idf.FREE)
     for row in smallest:
         for s in idf.NOISES:
@@ -193,10 +142,10 @@ def test_identifiability_quick(tmp_path):
     findings = (tmp_path / "findings.md").read_text()
     assert findings.strip() == meta["findings"] and "| parameter | sweep |" in findings
     for name in ("identifiability.png", "parameters.png"):
-        _png(tmp_path / name, (300, 600))
+        check_png(tmp_path / name, (300, 600))
 
     for name in ("identifiability.png", "parameters.png"):
         (tmp_path / name).unlink()
-    _run("identifiability.py", tmp_path, "--plot-only")
+    run_script("identifiability.py", tmp_path, "--plot-only", quick=False)
     for name in ("identifiability.png", "parameters.png"):
-        _png(tmp_path / name, (300, 600))
+        check_png(tmp_path / name, (300, 600))

@@ -281,3 +281,27 @@ def test_two_sided_mesh_uses_back_colors_on_back_faces():
     assert b[back][:, 1].max() > 0.3 and not np.allclose(a[back], b[back])
     front = np.asarray(fr.covered) & ~back
     np.testing.assert_allclose(a[front], b[front], atol=1e-14)
+
+
+def test_mesh_fragments_are_kept_per_camera(monkeypatch):
+    from diffshade import _render
+
+    monkeypatch.setattr(_render, "_MESH_CACHE", {})
+    small = ds.Scene(viewport=ds.Viewport(32, 32), geometry=ds.Icosphere(1.0, 1))
+    again = ds.Scene(viewport=ds.Viewport(32, 32), geometry=ds.Icosphere(1.0, 1))
+    moved = eqx.tree_at(
+        lambda s: s.modelview, small, jnp.asarray(np.diag([0.5, 0.5, 0.5, 1.0]), jnp.float32)
+    )
+    first = ds.fragments(small)
+    assert ds.fragments(again) is first  # equal geometry and camera: kept
+    other = ds.fragments(moved)
+    assert other is not first
+    assert not np.array_equal(np.asarray(other.covered), np.asarray(first.covered))
+    # Over the byte budget the least recently used entry goes, never the newest.
+    ds.fragments(small)  # small is now the most recently used
+    monkeypatch.setattr(_render, "_MESH_CACHE_BYTES", _render._cache_bytes() - 1)
+    third = ds.Scene(viewport=ds.Viewport(40, 40), geometry=ds.Icosphere(1.0, 1))
+    ds.fragments(third)
+    keys = list(_render._MESH_CACHE)
+    assert len(keys) < 3 and keys[-1] == _render._camera_key(third)
+    assert _render._camera_key(moved) not in keys
