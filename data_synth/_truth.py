@@ -14,18 +14,8 @@ import re
 from typing import Any
 
 import diffshade as ds
+from diffshade._params import LIGHT_KEYS, MATERIAL_KEYS
 
-MATERIAL_KEYS = ("ambient", "diffuse", "specular", "emission", "shininess")
-LIGHT_KEYS = (
-    "ambient",
-    "diffuse",
-    "specular",
-    "position",
-    "constant_attenuation",
-    "linear_attenuation",
-    "quadratic_attenuation",
-    "spot_exponent",
-)
 VECTOR_KEYS = ("ambient", "diffuse", "specular", "emission", "position")
 _NAME = re.compile(r"^(material|light_model|lights\[(\d+)\])\.([a-z_]+)$")
 
