@@ -35,17 +35,22 @@ from ._fit import (
     View,
     _CompileClock,
     _natural,
-    _prepare_view,
+    _precision,
+    _prepare,
     _Problem,
     _residuals,
     _unconstrained,
+    _View,
+    by_name,
+    closed_form_colors,
     default_solver,
+    make_solver,
     plain_solve,
     separable_solve,
     shininess_scan,
     uncertainty,
 )
-from ._params import Param, bilinear_pairs, initial, param, put, resolve, split
+from ._params import BOUNDARY_OFFSET, Param, initial, param, put, resolve
 from ._scene import Scene
 
 
@@ -153,7 +158,8 @@ def _scan_items_impl(batch, arrays, theta):
 
     def one(a, th):
         problem = _item_problem(batch, a)
-        return _natural(problem.params, shininess_scan(problem, _unconstrained(problem.params, th)))
+        u = _unconstrained(problem.params, th)
+        return _natural(problem.params, shininess_scan(problem, u)[0])
 
     return jax.vmap(one)(arrays, theta)
 
@@ -209,12 +215,6 @@ def _draw_starts(rng: np.random.Generator, params: Sequence[Param], base: np.nda
             out[:, sl] = base[:, sl] + rng.uniform(a, b, shape)
         lo += p.size
     return out
-
-
-def _default_batch_solver() -> Any:
-    import lineax as lx  # noqa: PLC0415
-
-    return optx.GaussNewton(rtol=1e-10, atol=1e-12, linear_solver=lx.QR())
 
 
 def _to_unconstrained(params: Sequence[Param], theta: np.ndarray, dtype: Any) -> np.ndarray:
@@ -353,50 +353,39 @@ def fit_batch(
             vals.append(a)
         fixed_params.append(tuple(ps))
         fixed_values.append(vals)
-    pairs = bilinear_pairs(params)
-    colors = tuple(k for k, p in enumerate(params) if p.kind == "color")
-    use_separable = bool(separable) and bool(colors) and not pairs
+    colors = closed_form_colors(params, separable)
+    use_separable = bool(colors)
 
     # Templates (fragments once per view), then per-item targets and weights.
     targets, weights = [], []
     templates = []
     quantum = 0.0
     for k, v in enumerate(views):
-        item0 = View(v.scene, images[k][0], None if v.weight is None else np.asarray(v.weight)[0])
-        view0, q = _prepare_view(k, item0, dtype, exclude_saturated, False)
+        scene, frags, t, w, q = _prepare(k, v, dtype, exclude_saturated, False, batch=True)
         quantum = max(quantum, q)
-        templates.append(view0)
-        pix = np.asarray(view0.frags.pixels)
-        c = view0.target.shape[-1]
-        im = images[k]
-        im = im[..., None] if im.ndim == 3 else im
-        im = im[..., :c].astype(np.float64)
-        if np.asarray(v.image).dtype == np.uint8:
-            im = im / 255.0
-        t = im.reshape(B, -1, c)[:, pix]
-        w = np.ones_like(t)
-        if v.weight is not None:
-            wt = np.asarray(v.weight, np.float64)
-            wt = wt[..., None] if wt.ndim == 3 else wt
-            w = w * np.broadcast_to(wt, im.shape).reshape(B, -1, c)[:, pix]
-        bad = ~np.isfinite(t)
-        w[bad] = 0.0
-        t = np.where(bad, 0.0, t)
-        if exclude_saturated and v.scene.clamp:
-            w[t >= 1.0 - 1e-7] = 0.0
+        sqrt_w = np.sqrt(w)
+        templates.append(
+            _View(scene, frags, jnp.asarray(t[0], dtype), jnp.asarray(sqrt_w[0], dtype))
+        )
         targets.append(t)
-        weights.append(np.sqrt(w))
-    problem = _Problem(
-        views=tuple(templates), params=params, linear=colors if use_separable else ()
-    )
+        weights.append(sqrt_w)
+    problem = _Problem(views=tuple(templates), params=params, linear=colors)
 
     # Starts: each item's own, then K - 1 perturbed ones.
     base = np.repeat(initial(first, params)[None], B, axis=0)
+    names = [q.name for q in params]
     for p, vals in zip(fixed_params[0], fixed_values[0], strict=True):
-        if p.name in [q.name for q in params]:
-            k = [q.name for q in params].index(p.name)
+        if p.name in names:
+            k = names.index(p.name)
             lo = sum(q.size for q in params[:k])
-            base[:, lo : lo + p.size] = np.maximum(vals, 1e-3) if p.kind != "position" else vals
+            low = BOUNDARY_OFFSET if p.kind != "position" else -np.inf
+            base[:, lo : lo + p.size] = np.maximum(vals, low)
+    # Overrides of free parameters are starts only (each solve puts its own values in):
+    # the scenes need not carry them.
+    for i, (ps, vals) in enumerate(zip(fixed_params, fixed_values, strict=True)):
+        keep = [j for j, p in enumerate(ps) if p.name not in names]
+        fixed_params[i] = tuple(ps[j] for j in keep)
+        fixed_values[i] = [vals[j] for j in keep]
     rng = np.random.default_rng(seed)
     all_starts = [base]
     for _ in range(starts - 1):
@@ -412,11 +401,12 @@ def fit_batch(
     }
 
     def arrays_for(rows: np.ndarray) -> tuple:
-        items = item_of[rows]
+        items = item_of[rows]  # sliced on the host: one transfer per device shard
+        host = np.dtype(dtype)
         return (
-            tuple(jnp.asarray(t[items], dtype) for t in targets),
-            tuple(jnp.asarray(w[items], dtype) for w in weights),
-            tuple(tuple(jnp.asarray(v[items], dtype) for v in vals) for vals in fixed_values),
+            tuple(np.asarray(t[items], host) for t in targets),
+            tuple(np.asarray(w[items], host) for w in weights),
+            tuple(tuple(np.asarray(v[items], host) for v in vals) for vals in fixed_values),
         )
 
     n_all = len(theta0)
@@ -487,18 +477,18 @@ def fit_batch(
         for a, old in zip((theta, codes, valid, rss), before, strict=True):
             a[todo[keep]] = old[keep]
 
-    with _CompileClock() as clock:
+    with _precision(dtype), _CompileClock() as clock:
         t0 = time.perf_counter()
         everyone = np.arange(n_all)
         if solver is None:
             # Gauss-Newton first (under vmap it is cheaper per step than LM's trust
             # region, whose branches all run); Levenberg-Marquardt for the items where
             # it did not succeed.
-            run(everyone, _default_batch_solver(), plain=not use_separable)
+            run(everyone, make_solver("gn"), plain=not use_separable)
             again = np.flatnonzero(~codes[:, 0] | ~np.all(np.isfinite(theta), axis=1))
             theta[again] = theta0[again]
-            run(again, default_solver(), plain=not use_separable)
-            chosen = default_solver()
+            chosen = default_solver(dtype)
+            run(again, chosen, plain=not use_separable)
         else:
             run(everyone, solver, plain=not use_separable)
             chosen = solver
@@ -526,6 +516,7 @@ def fit_batch(
     # Singular values of every item's scaled Jacobian, from its J^T J, all at once.
     scales = np.maximum(np.abs(theta_b), 1e-3)
     lams, vecs = np.linalg.eigh(gram * scales[:, :, None] * scales[:, None, :])
+    eps = float(np.finfo(np.dtype(dtype)).eps)
     for i in range(B):
         r = rows[i]
         name = STATUS_NAMES[int(np.argmax(codes[r]))] if codes[r].any() else "unknown"
@@ -545,23 +536,16 @@ def fit_batch(
             sigma,
             max(sigma, quantum),
             tolerance,
-            float(np.finfo(np.dtype(dtype)).eps),
+            eps,
         )
         values.append(theta_b[i])
         errors.append(unc["errors"])
         status.append(name)
         undetermined.append(unc["undetermined"])
-        pv, pe = split(params, theta_b[i]), split(params, unc["errors"])
         items.append(
             {
-                "params": {
-                    q.name: (float(a[0]) if q.size == 1 else a.tolist())
-                    for q, a in zip(params, pv, strict=True)
-                },
-                "stderr": {
-                    q.name: (float(e[0]) if q.size == 1 else e.tolist())
-                    for q, e in zip(params, pe, strict=True)
-                },
+                "params": by_name(params, theta_b[i]),
+                "stderr": by_name(params, unc["errors"]),
                 "status": name,
                 "converged": name == "successful",
                 "steps": int(steps[r]),

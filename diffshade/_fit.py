@@ -126,13 +126,7 @@ class FitResult:
 
     def to_json(self) -> dict:
         """The ``diffshade fit --json`` object (an undetermined standard error is null)."""
-
-        def plain(v: Any) -> Any:
-            a = np.asarray(v, dtype=float)
-            if a.ndim == 0:
-                return float(a) if np.isfinite(a) else None
-            return [float(x) if np.isfinite(x) else None for x in a]
-
+        plain = json_value
         return {
             "params": {k: plain(v) for k, v in self.params.items()},
             "stderr": {k: plain(v) for k, v in self.stderr.items()},
@@ -176,6 +170,24 @@ def _fmt(v: Any) -> str:
 
 
 # ------------------------------------------------------------------------- problem
+
+
+def json_value(v: Any) -> Any:
+    """A parameter's value or standard error for JSON: a number or a list of numbers, with
+    None (null) for what is not finite, such as an undetermined standard error."""
+    a = np.asarray(v, dtype=float)
+    if a.ndim == 0:
+        return float(a) if np.isfinite(a) else None
+    return [float(x) if np.isfinite(x) else None for x in a]
+
+
+def by_name(params: Sequence[Param], flat: Any) -> dict[str, Any]:
+    """Flat parameter values (or standard errors) by name: a float for a scalar, a list
+    for a color or a position."""
+    return {
+        q.name: float(v[0]) if q.size == 1 else np.asarray(v).tolist()
+        for q, v in zip(params, split(params, flat), strict=True)
+    }
 
 
 class _View(eqx.Module):
@@ -425,7 +437,8 @@ _solve_plain = eqx.filter_jit(plain_solve)
 @eqx.filter_jit
 def _jacobian(theta: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:
     """Residuals and their Jacobian in natural parameters, at the optimum."""
-    return _residuals(theta, problem), jax.jacfwd(_residuals)(theta, problem)
+    J, r = jax.jacfwd(lambda t: (_residuals(t, problem),) * 2, has_aux=True)(theta)
+    return r, J
 
 
 def _precision(dtype: Any) -> Any:
@@ -436,10 +449,14 @@ def _precision(dtype: Any) -> Any:
     return contextlib.nullcontext()
 
 
+def _sum_of_squares(r: jax.Array) -> jax.Array:
+    """The residual sum of squares; inf where a residual is not finite."""
+    return jnp.sum(jnp.where(jnp.isfinite(r), r * r, jnp.inf))
+
+
 @eqx.filter_jit
 def _rss_jit(theta: jax.Array, problem: _Problem) -> jax.Array:
-    r = _residuals(theta, problem)
-    return jnp.sum(jnp.where(jnp.isfinite(r), r * r, jnp.inf))
+    return _sum_of_squares(_residuals(theta, problem))
 
 
 def _rss(theta: jax.Array, problem: _Problem) -> float:
@@ -468,36 +485,24 @@ def scan_costs(problem: _Problem, starts: jax.Array) -> jax.Array:
     def cost(u: jax.Array) -> jax.Array:
         parts = split(problem.params, u)
         un = jnp.concatenate([parts[k] for k in nonlinear])
-        r = _separable(un, problem)[0]
-        return jnp.sum(jnp.where(jnp.isfinite(r), r * r, jnp.inf))
+        return _sum_of_squares(_separable(un, problem)[0])
 
     return jax.vmap(cost)(starts)
 
 
-def shininess_scan(problem: _Problem, u0: jax.Array) -> jax.Array:
-    """``u0`` with the shininess of :data:`SHININESS_SCAN` that fits best (traceable; ``u0``
-    itself where the scan does not apply or no candidate is finite)."""
+def shininess_scan(problem: _Problem, u0: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``u0`` with the shininess of :data:`SHININESS_SCAN` that fits best (colors in closed
+    form for each), and whether the scan applied and found a finite fit (traceable; ``u0``
+    itself where not)."""
     starts = _scan_starts(problem, u0)
     if starts is None:
-        return u0
+        return u0, jnp.array(False)
     costs = scan_costs(problem, starts)
-    best = starts[jnp.argmin(jnp.where(jnp.isfinite(costs), costs, jnp.inf))]
-    return jnp.where(jnp.any(jnp.isfinite(costs)), best, u0)
+    found = jnp.any(jnp.isfinite(costs))
+    return jnp.where(found, starts[jnp.argmin(costs)], u0), found
 
 
-_scan_costs = eqx.filter_jit(scan_costs)
-
-
-def _shininess_scan(problem: _Problem, u0: jax.Array) -> jax.Array | None:
-    """``u0`` with the shininess that fits best among :data:`SHININESS_SCAN` (colors in
-    closed form for each), or None if the scan does not apply."""
-    starts = _scan_starts(problem, u0)
-    if starts is None:
-        return None
-    costs = np.asarray(_scan_costs(problem, starts))
-    if not np.any(np.isfinite(costs)):
-        return None
-    return starts[int(np.argmin(costs))]
+_shininess_scan = eqx.filter_jit(shininess_scan)
 
 
 def _solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, separable: bool):
@@ -508,8 +513,8 @@ def _solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, separa
         if not bool(valid):
             # Restart from the best shininess of a coarse scan (the closed form makes each
             # candidate cheap): a start far below the truth can lead it astray.
-            restart = _shininess_scan(problem, u0)
-            if restart is not None:
+            restart, found = _shininess_scan(problem, u0)
+            if bool(found):
                 theta2, result2, steps2, valid2 = _solve_separable(
                     problem, restart, solver, max_steps
                 )
@@ -573,19 +578,38 @@ def _as_views(views: Any) -> list[View]:
     return out
 
 
-def _prepare_view(
-    k: int, view: View, dtype: Any, exclude_saturated: bool, srgb: bool
-) -> tuple[_View, float]:
+def closed_form_colors(params: Sequence[Param], separable: bool | str) -> tuple[int, ...]:
+    """The indices of the free colors that the separable solve finds in closed form (none:
+    the plain solve). ``separable``: ``"auto"`` (where it applies), True (raise where it
+    does not) or False."""
+    pairs = bilinear_pairs(params)
+    colors = tuple(k for k, p in enumerate(params) if p.kind == "color")
+    if separable is True and (pairs or not colors):
+        raise ValueError(
+            "separable=True: needs free colors, and no material color free together with a "
+            f"light color of the same term (got {pairs})"
+        )
+    return colors if separable and not pairs else ()
+
+
+def _prepare(
+    k: int, view: View, dtype: Any, exclude_saturated: bool, srgb: bool, batch: bool = False
+) -> tuple[Scene, Any, np.ndarray, np.ndarray, float]:
+    """A view's scene (cast to ``dtype``), its compacted fragments, and the targets and
+    weights over the covered pixels, ``(n, c)`` each (``(B, n, c)`` with ``batch``: the
+    image, and the weight if given, then have a leading batch axis); and the targets'
+    quantization (see :func:`_quantum`)."""
     scene = cast(view.scene, dtype)
-    image = np.asarray(view.image)
     c = scene.shape[2]
     h, w = scene.viewport.height, scene.viewport.width
+    image = np.asarray(view.image)
+    lead = image.shape[:1] if batch else ()
     is_8bit = image.dtype == np.uint8
-    if image.ndim == 2:
+    if image.ndim == len(lead) + 2:
         image = image[..., None]
-    if image.ndim != 3 or image.shape[:2] != (h, w) or image.shape[2] < c:
+    if image.ndim != len(lead) + 3 or image.shape[len(lead) : -1] != (h, w) or image.shape[-1] < c:
         raise ValueError(
-            f"views[{k}].image: expected shape ({h}, {w}, {c}) to match the scene's viewport "
+            f"views[{k}].image: expected shape {(*lead, h, w, c)} to match the scene's viewport "
             f"and channels, got {image.shape}"
         )
     image = image[..., :c].astype(np.float64)
@@ -596,22 +620,33 @@ def _prepare_view(
         image = srgb_to_linear(image)
     frags = compute_fragments(scene).compact()
     pix = np.asarray(frags.pixels)
-    target = image.reshape(-1, c)[pix]
+    target = image.reshape(*lead, -1, c)[..., pix, :]
     weight = np.ones_like(target)
     if view.weight is not None:
         wt = np.asarray(view.weight, dtype=np.float64)
-        wt = wt[..., None] if wt.ndim == 2 else wt
-        if wt.shape[:2] != (h, w) or not np.all(np.isfinite(wt)) or np.any(wt < 0):
+        wt = wt[..., None] if wt.ndim == len(lead) + 2 else wt
+        if (
+            wt.shape[: len(lead) + 2] != (*lead, h, w)
+            or not np.all(np.isfinite(wt))
+            or np.any(wt < 0)
+        ):
             raise ValueError(
                 f"views[{k}].weight: expected finite weights >= 0 of shape ({h}, {w}) or "
                 f"({h}, {w}, {c})"
             )
-        weight = weight * np.broadcast_to(wt, (h, w, c)).reshape(-1, c)[pix]
+        weight = weight * np.broadcast_to(wt, (*lead, h, w, c)).reshape(*lead, -1, c)[..., pix, :]
     bad = ~np.isfinite(target)
     weight[bad] = 0.0  # a NaN in the target is a pixel to ignore, never a NaN result
     target = np.where(bad, 0.0, target)
     if exclude_saturated and scene.clamp:
         weight[target >= 1.0 - 1e-7] = 0.0
+    return scene, frags, target, weight, quantum
+
+
+def _prepare_view(
+    k: int, view: View, dtype: Any, exclude_saturated: bool, srgb: bool
+) -> tuple[_View, float]:
+    scene, frags, target, weight, quantum = _prepare(k, view, dtype, exclude_saturated, srgb)
     return (
         _View(
             scene=scene,
@@ -708,19 +743,13 @@ def fit(
         raise ValueError(
             f"solver must be an optimistix least-squares solver or minimiser, got {solver!r}"
         )
-    pairs = bilinear_pairs(params)
-    colors = tuple(k for k, p in enumerate(params) if p.kind == "color")
-    if separable is True and (pairs or not colors):
-        raise ValueError(
-            "separable=True: needs free colors, and no material color free together with a "
-            f"light color of the same term (got {pairs})"
-        )
-    use_separable = bool(separable) and bool(colors) and not pairs
+    colors = closed_form_colors(params, separable)
+    use_separable = bool(colors)
     prepared = [_prepare_view(k, v, dtype, exclude_saturated, srgb) for k, v in enumerate(views)]
     problem = _Problem(
         views=tuple(p[0] for p in prepared),
         params=params,
-        linear=colors if use_separable else (),
+        linear=colors,
     )
     quantum = max(p[1] for p in prepared)
     u0 = jnp.asarray(_unconstrained(params, jnp.asarray(initial(first, params), dtype)), dtype)
@@ -729,11 +758,8 @@ def fit(
         theta, result, steps, fell_back = _solve(problem, u0, solver, max_steps, use_separable)
         seconds = time.perf_counter() - t0
     compile_seconds = clock.seconds
+    seconds = max(seconds - compile_seconds, 0.0)
     with _precision(dtype):
-        if compile_seconds > 0:  # first call of this problem structure: time a warm run
-            t0 = time.perf_counter()
-            theta, result, steps, fell_back = _solve(problem, u0, solver, max_steps, use_separable)
-            seconds = time.perf_counter() - t0
         r, J = _jacobian(theta, problem)
     return _report(
         problem,
@@ -947,7 +973,7 @@ def _report(
     err, cov, corr, undetermined = u["errors"], u["covariance"], u["correlation"], u["undetermined"]
     rank, cond = u["rank"], u["condition_number"]
     comp_names = [c for q in params for c in q.components]
-    report = [_explain(g, views[0].scene, len(views)) for g in undetermined]
+    report = [_explain(g, len(views)) for g in undetermined]
     if n == 0:
         report.insert(
             0,
@@ -962,11 +988,7 @@ def _report(
     fitted = []
     for v in views:
         fitted.append(inject(cast(v.scene, jnp.asarray(theta).dtype), params, jnp.asarray(theta)))
-    values = {}
-    errors = {}
-    for q, val, e in zip(params, split(params, theta), split(params, err), strict=True):
-        values[q.name] = float(val[0]) if q.size == 1 else np.asarray(val).tolist()
-        errors[q.name] = float(e[0]) if q.size == 1 else np.asarray(e).tolist()
+    values, errors = by_name(params, theta), by_name(params, err)
     method = "separable" if separable and not fell_back else "plain"
     if separable and fell_back:
         method = "separable, then plain"
@@ -998,7 +1020,7 @@ def _report(
     )
 
 
-def _explain(group: list[str], scene: Scene, n_views: int) -> str:
+def _explain(group: list[str], n_views: int) -> str:
     """A plain sentence about one undetermined group of parameters."""
     att = [g for g in group if g.endswith("_attenuation")]
     colors = [

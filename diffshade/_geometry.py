@@ -40,10 +40,9 @@ class _PixelSet(eqx.Module):
         """Only the covered pixels (needs concrete fragments, not traced ones)."""
         keep = np.flatnonzero(np.asarray(self.covered))
         pixels = keep if self.pixels is None else np.asarray(self.pixels)[keep]
-        idx = jnp.asarray(keep)
 
-        def take(x: Any) -> Any:
-            return jax.tree.map(lambda a: a[idx], x)
+        def take(x: Any) -> Any:  # on the host: one copy each, no eager device gathers
+            return jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[keep]), x)
 
         out = eqx.tree_at(
             lambda f: f.pixels, self, jnp.asarray(pixels, jnp.int32), is_leaf=lambda x: x is None

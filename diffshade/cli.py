@@ -211,6 +211,7 @@ def _fit_batch(args: argparse.Namespace) -> None:
 
     import data_synth  # noqa: PLC0415
     import diffshade as ds  # noqa: PLC0415
+    from diffshade._fit import json_value  # noqa: PLC0415
     from diffshade._params import allowed_names, get, param  # noqa: PLC0415
 
     dataset = data_synth.load(args.dataset)
@@ -274,6 +275,8 @@ def _fit_batch(args: argparse.Namespace) -> None:
                     line = {
                         "id": sample.id,
                         **item,
+                        "params": {k: json_value(v) for k, v in item["params"].items()},
+                        "stderr": {k: json_value(v) for k, v in item["stderr"].items()},
                         "seconds": share,
                         "compile_seconds": result.compile_seconds,
                     }
