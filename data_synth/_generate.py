@@ -16,7 +16,6 @@ last few samples, never lists a half-written file, and ``resume=True`` finishes 
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import time
@@ -26,6 +25,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 import diffshade as ds
+from diffshade._progress import Progress
 
 from ._manifest import (
     FORMAT,
@@ -40,7 +40,6 @@ from ._manifest import (
 )
 from ._noise import Noise, add_noise, parse_noise
 from ._presets import PRESETS, Context
-from ._progress import Progress
 from ._truth import shared_truth, truth_of
 
 FLUSH_SECONDS = 1.0
@@ -88,33 +87,6 @@ def make_settings(
     }
 
 
-# -------------------------------------------------------------------- rendering
-
-
-def _camera_key(scene: ds.Scene) -> str:
-    """What the geometry stage depends on, as a string."""
-    d = ds.scene_to_dict(scene)
-    keys = ("viewport", "projection", "modelview", "geometry", "shade_model", "normalize")
-    return json.dumps({k: d[k] for k in keys} | {"dtype": str(scene.dtype)})
-
-
-class Renderer:
-    """``ds.shade`` over fragments cached per geometry and camera (rasterizing a mesh
-    costs far more than shading it)."""
-
-    def __init__(self) -> None:
-        self.cache: dict[str, Any] = {}
-
-    def fragments(self, scene: ds.Scene) -> Any:
-        key = _camera_key(scene)
-        if key not in self.cache:
-            self.cache[key] = ds.fragments(scene)
-        return self.cache[key]
-
-    def render(self, scene: ds.Scene) -> np.ndarray:
-        return np.asarray(ds.shade(scene, self.fragments(scene)))
-
-
 # ---------------------------------------------------------------------- samples
 
 
@@ -122,15 +94,14 @@ class Job(NamedTuple):
     root: Path
     settings: dict[str, Any]
     noise: Noise
-    renderer: Renderer
 
 
 def _write_view(job: Job, index: int, k: int, scene: ds.Scene) -> dict[str, Any]:
     """Render, add noise, write the view's files; its manifest entry."""
     seed = job.settings["seed"]
-    image = add_noise(
-        job.renderer.render(scene), job.noise, np.random.default_rng([seed, index, 1 + k])
-    )
+    # ds.fragments keeps a mesh's fragments per camera: a preset's meshes rasterize once.
+    clean = np.asarray(ds.shade(scene, ds.fragments(scene)))
+    image = add_noise(clean, job.noise, np.random.default_rng([seed, index, 1 + k]))
     stem = f"{sample_id(index)}/v{k}"
     images = {"exr": f"{stem}.exr"}
     ds.write_image(job.root / images["exr"], image, scene=scene)
@@ -152,7 +123,7 @@ def make_sample(job: Job, index: int) -> dict[str, Any]:
     """Draw sample ``index``, write its files, and return its manifest entry."""
     s = job.settings
     rng = np.random.default_rng([s["seed"], index])
-    draw = PRESETS[s["preset"]].draw(rng, index, Context(s["size"], job.renderer.fragments))
+    draw = PRESETS[s["preset"]].draw(rng, index, Context(s["size"], ds.fragments))
     (job.root / sample_id(index)).mkdir(exist_ok=True)
     views = [_write_view(job, index, k, scene) for k, scene in enumerate(draw.scenes)]
     return {
@@ -263,7 +234,7 @@ def generate(
     entries = prepare(root, wanted, resume)
     reused = len(entries)
     root.mkdir(parents=True, exist_ok=True)
-    job = Job(root, settings, parse_noise(noise), Renderer())
+    job = Job(root, settings, parse_noise(noise))
     path = root / MANIFEST
     complete = False
 

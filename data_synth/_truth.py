@@ -10,14 +10,12 @@ are exactly the numbers that made the image.
 
 from __future__ import annotations
 
-import re
 from typing import Any
 
 import diffshade as ds
-from diffshade._params import LIGHT_KEYS, MATERIAL_KEYS
+from diffshade._params import _NAME, COLORS, LIGHT_KEYS, MATERIAL_KEYS
 
-VECTOR_KEYS = ("ambient", "diffuse", "specular", "emission", "position")
-_NAME = re.compile(r"^(material|light_model|lights\[(\d+)\])\.([a-z_]+)$")
+VECTOR_KEYS = (*COLORS, "position")
 
 
 def _value(key: str, v: Any) -> Any:

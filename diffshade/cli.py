@@ -238,9 +238,10 @@ def _fit_batch(args: argparse.Namespace) -> None:
         )
         groups.setdefault(key, []).append(sample)
     sink = out_path.open("a") if out_path is not None else sys.stdout
+    from ._progress import Progress  # noqa: PLC0415
+
     total, finished = len(todo), 0
-    start_time = time.perf_counter()
-    _progress(finished, total, start_time, len(done))
+    bar = Progress(total, label="fit-batch")
     try:
         for samples in groups.values():
             for lo in range(0, len(samples), args.chunk):
@@ -283,24 +284,11 @@ def _fit_batch(args: argparse.Namespace) -> None:
                     sink.write(json.dumps(line) + "\n")
                 sink.flush()
                 finished += len(chunk)
-                _progress(finished, total, start_time, len(done))
+                bar.update(finished)
     finally:
         if sink is not sys.stdout:
             sink.close()
-    print(file=sys.stderr)
-
-
-def _progress(done: int, total: int, start: float, skipped: int) -> None:
-    width = 30
-    filled = int(width * done / total) if total else width
-    bar = "=" * filled + ">" * (filled < width) + " " * (width - filled - 1)
-    note = f" ({skipped} already done)" if skipped else ""
-    print(
-        f"\rfit-batch {done}/{total} [{bar}] {time.perf_counter() - start:.1f} s{note}",
-        end="",
-        file=sys.stderr,
-        flush=True,
-    )
+    bar.close(finished, f"{len(done)} already done" if done else "")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -24,7 +24,7 @@ import data_synth
 import data_synth._generate as generator
 import diffshade as ds
 from data_synth import DatasetError
-from data_synth._progress import Progress
+from diffshade._progress import Progress
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZE = 32

@@ -1,5 +1,7 @@
 """A one-line progress bar on stderr: ``samples 37/200 [=====>    ] 2.1 s``.
 
+Used by ``diffshade fit-batch`` and ``python -m data_synth``.
+
 On a terminal it is redrawn in place (at most ten times a second); elsewhere (a log
 file, a pipe) it stays quiet until the final line.
 """
@@ -23,10 +25,18 @@ def bar(done: int, total: int, width: int = WIDTH) -> str:
 
 
 class Progress:
-    """Progress of ``total`` samples; ``update(done)`` after each, ``close(note)`` at the end."""
+    """Progress of ``total`` items, named ``label``; ``update(done)`` after each,
+    ``close(done, note)`` at the end."""
 
-    def __init__(self, total: int, enabled: bool = True, stream: TextIO | None = None):
+    def __init__(
+        self,
+        total: int,
+        enabled: bool = True,
+        stream: TextIO | None = None,
+        label: str = "samples",
+    ):
         self.total = total
+        self.label = label
         self.enabled = enabled
         self.stream = sys.stderr if stream is None else stream
         self.tty = enabled and bool(getattr(self.stream, "isatty", lambda: False)())
@@ -35,7 +45,7 @@ class Progress:
 
     def line(self, done: int) -> str:
         seconds = time.perf_counter() - self.start
-        return f"samples {done}/{self.total} {bar(done, self.total)} {seconds:.1f} s"
+        return f"{self.label} {done}/{self.total} {bar(done, self.total)} {seconds:.1f} s"
 
     def update(self, done: int) -> None:
         now = time.perf_counter()
