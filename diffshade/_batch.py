@@ -401,12 +401,13 @@ def fit_batch(
     }
 
     def arrays_for(rows: np.ndarray) -> tuple:
-        items = item_of[rows]  # sliced on the host: one transfer per device shard
-        host = np.dtype(dtype)
+        # Device arrays, not NumPy ones: with host arrays passed to the concurrent shard
+        # solves, two simulated CPU devices deadlocked (bench_batch, 40 items).
+        items = item_of[rows]
         return (
-            tuple(np.asarray(t[items], host) for t in targets),
-            tuple(np.asarray(w[items], host) for w in weights),
-            tuple(tuple(np.asarray(v[items], host) for v in vals) for vals in fixed_values),
+            tuple(jnp.asarray(t[items], dtype) for t in targets),
+            tuple(jnp.asarray(w[items], dtype) for w in weights),
+            tuple(tuple(jnp.asarray(v[items], dtype) for v in vals) for vals in fixed_values),
         )
 
     n_all = len(theta0)

@@ -97,20 +97,11 @@ def samples(
     return times
 
 
-def timed(f: Callable[[], Any], **kwargs: Any) -> dict[str, Any]:
-    """Time ``f``: the first call (compile plus run, for a jitted function) on its own,
-    which is also the warm-up, then :func:`samples` (same keyword arguments). Returns
-    ``first_s``, ``median_s``, ``min_s`` and ``repeats``."""
-    t = time.perf_counter()
+def median_time(f: Callable[[], Any], repeat: int) -> float:
+    """Median seconds per call of ``f`` (which must block until its result is ready) over
+    ``repeat`` calls, after one warm-up call (for a jitted function: its compilation)."""
     f()
-    first = time.perf_counter() - t
-    times = samples(f, **kwargs)
-    return {
-        "first_s": first,
-        "median_s": statistics.median(times),
-        "min_s": min(times),
-        "repeats": len(times),
-    }
+    return statistics.median(samples(f, min_repeat=repeat, max_repeat=repeat))
 
 
 def _clean(x: Any) -> Any:

@@ -23,6 +23,10 @@ import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import _common  # noqa: E402
+
 FREE = (
     "material.diffuse,material.specular,material.shininess,material.emission,"
     "lights[0].linear_attenuation"
@@ -189,8 +193,8 @@ def main() -> None:
         f"{one['single_coarse_to_fine_solve_seconds'] * 1e3:.2f} ms"
     )
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"items": args.items, "results": results}, indent=2))
+        meta = {"hardware": _common.hardware(), "versions": _common.versions()}
+        _common.write_json(args.out, {**meta, "items": args.items, "results": results})
 
 
 if __name__ == "__main__":

@@ -25,8 +25,11 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import _common  # noqa: E402
 import numpy as np  # noqa: E402
+from _common import median_time  # noqa: E402
 
 TRUTH = np.array([0.6, 0.4, 0.3, 0.8, 0.7, 0.9, 25.0])
 FACTORS = np.array([1.5, 0.7, 1.8, 0.6, 1.4, 1.3, 1.7])
@@ -62,16 +65,6 @@ class NumpyModel:
         return (np.clip(color, 0, 1) - self.y)[self.keep]
 
 
-def time_to(f, repeat: int) -> float:
-    f()
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
-
-
 def bench_diffshade(ds, target, size, repeat):
     start = scene(ds, TRUTH * FACTORS, size)
     out = {}
@@ -86,10 +79,12 @@ def bench_diffshade(ds, target, size, repeat):
             nonlocal r
             r = ds.fit((start, target), FREE, **kw)
 
-        wall = time_to(run, repeat)
+        wall = median_time(run, repeat)
         err = float(np.max(np.abs(r.values / TRUTH - 1)))
+        # `seconds` of one call is noisy: the median over repeated calls.
+        secs = [ds.fit((start, target), FREE, **kw).seconds for _ in range(repeat)]
         out[label] = {
-            "seconds": float(np.median([r.seconds])),
+            "seconds": float(np.median(secs)),
             "solve_seconds_first": first.seconds,
             "compile_seconds": first.compile_seconds,
             "call_seconds": wall,
@@ -97,11 +92,6 @@ def bench_diffshade(ds, target, size, repeat):
             "error": err,
             "method": r.method,
         }
-        # `seconds` of one call is noisy: take the median over repeated calls.
-        secs = []
-        for _ in range(repeat):
-            secs.append(ds.fit((start, target), FREE, **kw).seconds)
-        out[label]["seconds"] = float(np.median(secs))
     return out
 
 
@@ -119,7 +109,7 @@ def bench_scipy(target, size, repeat):
                 model.residuals, p0, method=method, xtol=1e-12, ftol=1e-12, gtol=1e-12
             )
 
-        secs = time_to(run, max(3, repeat // 3))
+        secs = median_time(run, max(3, repeat // 3))
         r = res["r"]
         out[f"scipy least_squares {method} (finite differences)"] = {
             "seconds": secs,
@@ -271,9 +261,9 @@ def main() -> None:
         f"(process {cache[0]['process_seconds']:.1f} s then {cache[1]['process_seconds']:.1f} s)"
     )
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(
-            json.dumps({"size": args.size, "results": results, "cache": cache}, indent=2)
+        meta = {"hardware": _common.hardware(), "versions": _common.versions()}
+        _common.write_json(
+            args.out, {**meta, "size": args.size, "results": results, "cache": cache}
         )
 
 

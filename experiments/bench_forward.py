@@ -26,18 +26,9 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
 
-
-def median_time(f, repeat: int) -> float:
-    import numpy as np  # noqa: PLC0415
-
-    f()
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        f()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
+from _common import median_time  # noqa: E402
 
 
 def scene_for(size: int):

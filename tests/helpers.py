@@ -1,6 +1,9 @@
-"""Shared test helpers: tolerances, finite differences, parameter lists."""
+"""Shared test helpers: tolerances, finite differences, parameter lists, the command."""
 
 from __future__ import annotations
+
+import subprocess
+import sys
 
 import equinox as eqx
 import jax
@@ -63,3 +66,15 @@ SPECULAR_MODELS = ("blinn", "phong")
 
 def replace(tree, where, value):
     return eqx.tree_at(where, tree, value)
+
+
+def run_cli(*args: str, cwd, env=None, timeout: int = 600) -> subprocess.CompletedProcess:
+    """``python -m diffshade ARGS`` in ``cwd``, its output captured."""
+    return subprocess.run(
+        [sys.executable, "-m", "diffshade", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )

@@ -14,6 +14,7 @@ import pytest
 
 import diffshade as ds
 from tests.batch_worker import FREE, problem
+from tests.helpers import run_cli
 
 WORKER = Path(__file__).with_name("batch_worker.py")
 ROOT = Path(__file__).resolve().parents[1]
@@ -187,18 +188,9 @@ def test_fit_batch_command_writes_json_lines_and_resumes(tmp_path):
     data = tmp_path / "data"
     data_synth.generate(data, n=5, seed=3, preset="lecture", size=32, progress=False)
     out = tmp_path / "fits.jsonl"
-    cmd = [
-        sys.executable,
-        "-m",
-        "diffshade",
-        "fit-batch",
-        "--dataset",
-        str(data),
-        "--out",
-        str(out),
-    ]
+    cmd = ["fit-batch", "--dataset", str(data), "--out", str(out)]
     env = dict(os.environ, DIFFSHADE_CACHE=str(tmp_path / "cache"))
-    r = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    r = run_cli(*cmd, cwd=tmp_path, env=env)
     assert r.returncode == 0, r.stderr
     assert "fit-batch 5/5" in r.stderr  # the progress bar
     lines = [json.loads(line) for line in out.read_text().splitlines()]
@@ -224,7 +216,7 @@ def test_fit_batch_command_writes_json_lines_and_resumes(tmp_path):
     # An interrupted run: two results and half a line. The rerun skips the finished items.
     text = out.read_text().splitlines()
     out.write_text("\n".join(text[:2]) + "\n" + text[2][:20])
-    r = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    r = run_cli(*cmd, cwd=tmp_path, env=env)
     assert r.returncode == 0, r.stderr
     assert "2 already done" in r.stderr
     again = [json.loads(line) for line in out.read_text().splitlines() if line.endswith("}")]

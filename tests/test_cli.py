@@ -3,22 +3,15 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 
 import diffshade as ds
+from tests.helpers import run_cli
 
 
 def run(*args, cwd):
-    return subprocess.run(
-        [sys.executable, "-m", "diffshade", *args],
-        cwd=cwd,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    return run_cli(*args, cwd=cwd, timeout=300)
 
 
 def test_demo_renders_the_lecture_sphere_and_fits_it_back(tmp_path):

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import jax.numpy as jnp
 import numpy as np
@@ -15,6 +13,7 @@ from jax.test_util import check_grads
 
 import diffshade as ds
 from diffshade import _fit
+from tests.helpers import run_cli
 
 FREE = "material.diffuse,material.specular,material.shininess"
 V = ds.Viewport(80, 80)
@@ -303,17 +302,6 @@ def test_bad_fit_input(target):
         ds.fit((s, target), "material.diffuse,lights[0].diffuse", separable=True)
     with pytest.raises(ValueError, match="views"):
         ds.fit([], FREE)
-
-
-def run_cli(*args, cwd, env=None):
-    return subprocess.run(
-        [sys.executable, "-m", "diffshade", *args],
-        cwd=cwd,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
 
 
 def test_fit_command(tmp_path, target):
