@@ -615,7 +615,8 @@ def _prepare(
     image = image[..., :c].astype(np.float64)
     if is_8bit:
         image = image / 255.0
-    quantum = _quantum(image, is_8bit, view.image)
+    # A batch's quantization from its first item (the items share a format).
+    quantum = _quantum(image[0] if batch else image, is_8bit, view.image)
     if srgb:
         image = srgb_to_linear(image)
     frags = compute_fragments(scene).compact()
@@ -758,8 +759,13 @@ def fit(
         theta, result, steps, fell_back = _solve(problem, u0, solver, max_steps, use_separable)
         seconds = time.perf_counter() - t0
     compile_seconds = clock.seconds
-    seconds = max(seconds - compile_seconds, 0.0)
     with _precision(dtype):
+        if compile_seconds > 0:
+            # First call of this problem structure: the compile events overlap (nested
+            # tracing), so elapsed minus compile time says nothing; time a warm run.
+            t0 = time.perf_counter()
+            theta, result, steps, fell_back = _solve(problem, u0, solver, max_steps, use_separable)
+            seconds = time.perf_counter() - t0
         r, J = _jacobian(theta, problem)
     return _report(
         problem,
@@ -782,8 +788,8 @@ def fit(
 
 class _CompileClock:
     """Adds up the time JAX spends tracing, lowering and compiling while it is open
-    (from JAX's monitoring events), so a fit's first call reports its solve time and
-    its compile time apart without running twice."""
+    (from JAX's monitoring events): a fit's compile time. Nested events overlap, so the
+    sum can exceed the wall time; a first call's solve time is timed on a warm run."""
 
     _listening = False
     _open: list[_CompileClock] = []
