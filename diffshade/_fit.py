@@ -466,14 +466,38 @@ def _rss(theta: jax.Array, problem: _Problem) -> float:
 SHININESS_SCAN = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
 
 
+def _shininess_at(problem: _Problem) -> int | None:
+    """Where the shininess sits in the parameter vector (None: not free)."""
+    names = [p.name for p in problem.params]
+    if "material.shininess" not in names:
+        return None
+    k = names.index("material.shininess")
+    return sum(p.size for p in problem.params[:k])
+
+
+def _restart_helps(problem: _Problem, u: jax.Array, theta: jax.Array) -> bool:
+    """Whether a separable solve that ended invalid at ``theta`` (natural) is worth
+    restarting from ``u`` (unconstrained): unless its colors are all >= 0 (so the
+    clamp, not a wrong branch, broke the closed form) and the shininess of ``u`` lies
+    within one step of :data:`SHININESS_SCAN` of that of ``theta``, where a restart
+    runs into the same clamp."""
+    at = _shininess_at(problem)
+    if at is None:
+        return False
+    parts = split(problem.params, np.asarray(theta))
+    if any(np.any(parts[k] < 0) for k in problem.linear):
+        return True
+    step = float(np.max(np.diff(np.log(SHININESS_SCAN))))
+    s = float(theta[at])
+    return not (s > 0 and abs(float(u[at]) - math.log(s)) <= step)
+
+
 def _scan_starts(problem: _Problem, u0: jax.Array) -> jax.Array | None:
     """``u0`` once per shininess of :data:`SHININESS_SCAN`, or None if the shininess is not
     free or there are no colors to solve in closed form."""
-    names = [p.name for p in problem.params]
-    if "material.shininess" not in names or not problem.linear:
+    at = _shininess_at(problem)
+    if at is None or not problem.linear:
         return None
-    k = names.index("material.shininess")
-    at = sum(p.size for p in problem.params[:k])
     grid = jnp.log(jnp.asarray(SHININESS_SCAN, u0.dtype))
     return jnp.tile(u0, (len(SHININESS_SCAN), 1)).at[:, at].set(grid)
 
@@ -512,9 +536,11 @@ def _solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, separa
         theta, result, steps, valid = _solve_separable(problem, u0, solver, max_steps)
         if not bool(valid):
             # Restart from the best shininess of a coarse scan (the closed form makes each
-            # candidate cheap): a start far below the truth can lead it astray.
+            # candidate cheap): a start far below the truth can lead it astray. Not where
+            # the clamp broke the closed form and the scan points back to where the solve
+            # ended (a smooth-shaded mesh whose highlight vertices saturate, as in the demo).
             restart, found = _shininess_scan(problem, u0)
-            if bool(found):
+            if bool(found) and _restart_helps(problem, restart, theta):
                 theta2, result2, steps2, valid2 = _solve_separable(
                     problem, restart, solver, max_steps
                 )

@@ -107,6 +107,25 @@ def test_recovers_from_a_smooth_shaded_glut_sphere(glut_target):
         assert r.status == "successful" and rel_error(r) <= 1e-6, r.values
 
 
+def test_a_saturated_gouraud_highlight_goes_on_with_the_plain_solve(glut_target, monkeypatch):
+    """The lecture's highlight saturates vertices of the glut sphere, so the closed form
+    does not hold at the solution: the fit goes on with the plain solve from the separable
+    result, without a second separable solve from a shininess scan (it would end at the
+    same clamp)."""
+    s, img = glut_target
+    calls = []
+    real = _fit._solve_separable
+    monkeypatch.setattr(_fit, "_solve_separable", lambda *a: calls.append(a) or real(*a))
+    start = lecture(
+        ds.Material(diffuse=(0.7, 0.35, 0.6), specular=(0.6, 0.8, 1.3), shininess=40.0),
+        geometry=s.geometry,
+        viewport=s.viewport,
+    )
+    r = ds.fit((start, img), FREE)
+    assert r.method == "separable, then plain" and len(calls) == 1
+    assert r.status == "successful" and rel_error(r) <= 1e-6, r.values
+
+
 def test_recovers_from_an_8bit_png(glut_target, tmp_path):
     """The 8-bit image bounds the error by its quantization (measured here: relative error
     1.9e-3 for the shininess, 1e-4 for the diffuse)."""
