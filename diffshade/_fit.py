@@ -480,10 +480,8 @@ def _restart_helps(problem: _Problem, u: jax.Array, theta: jax.Array) -> bool:
     restarting from ``u`` (unconstrained): unless its colors are all >= 0 (so the
     clamp, not a wrong branch, broke the closed form) and the shininess of ``u`` lies
     within one step of :data:`SHININESS_SCAN` of that of ``theta``, where a restart
-    runs into the same clamp."""
+    runs into the same clamp. Only called where the scan ran (the shininess is free)."""
     at = _shininess_at(problem)
-    if at is None:
-        return False
     parts = split(problem.params, np.asarray(theta))
     if any(np.any(parts[k] < 0) for k in problem.linear):
         return True
