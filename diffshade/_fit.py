@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Sequence
@@ -55,6 +56,7 @@ from ._params import (
     bilinear_pairs,
     initial,
     inject,
+    lower_bound,
     resolve,
     split,
     to_natural,
@@ -63,19 +65,13 @@ from ._params import (
 from ._render import fragments as compute_fragments
 from ._render import shade_samples
 from ._scene import Scene, cast
+from ._solver import BoundedLevenbergMarquardt
+from ._status import names as _status_names
+from ._status import status_name
+from ._verdict import sentence as verdict_sentence
+from ._verdict import verdict
 
-STATUS_NAMES = (
-    "successful",
-    "nonlinear_max_steps_reached",
-    "nonlinear_divergence",
-    "nonfinite",
-    "max_steps_reached",
-    "singular",
-    "breakdown",
-    "stagnation",
-    "conlim",
-    "nonfinite_input",
-)
+STATUS_NAMES = tuple(_status_names())
 
 
 class View(NamedTuple):
@@ -96,7 +92,11 @@ class FitResult:
     positions); an undetermined parameter's standard error is ``inf``.
     ``correlation`` is over ``components`` (one name per fitted number).
     ``undetermined`` lists groups of parameter names that the images do not separate;
-    ``report`` says so in sentences.
+    ``at_bound`` the parameters that end on their bound (0: a term the images lack),
+    whose standard errors are then null. ``misfit`` says whether the model fails to
+    explain the images (see ``_verdict``; None where no pixel carries information),
+    with the figures in ``fit_quality``; the standard errors mean something only where
+    it is False. ``report`` says all this in sentences.
     """
 
     scene: Scene
@@ -119,6 +119,9 @@ class FitResult:
     condition_number: float
     singular_values: np.ndarray
     undetermined: list[list[str]]
+    at_bound: list[str]
+    misfit: bool | None
+    fit_quality: dict
     report: list[str]
     method: str
     seconds: float
@@ -137,6 +140,10 @@ class FitResult:
             "seconds": self.seconds,
             "compile_seconds": self.compile_seconds,
             "undetermined": self.undetermined,
+            "at_bound": self.at_bound,
+            "misfit": self.misfit,
+            "fit_quality": dict(self.fit_quality),
+            "stderr_trustworthy": self.misfit is False,
             "method": self.method,
             "noise": self.noise,
             "rank": self.rank,
@@ -201,6 +208,8 @@ class _Problem(eqx.Module):
     views: tuple[_View, ...]
     params: tuple[Param, ...] = eqx.field(static=True)
     linear: tuple[int, ...] = eqx.field(static=True)  # indices of closed-form colors
+    # Bounded parameters solved as log (solvers without bounds) or as they are.
+    log: bool = eqx.field(static=True, default=False)
 
 
 def _model(view: _View, scene: Scene) -> tuple[jax.Array, jax.Array]:
@@ -216,20 +225,26 @@ def _residuals(theta: jax.Array, problem: _Problem) -> jax.Array:
     return jnp.concatenate(out)
 
 
-def _natural(problem_params: Sequence[Param], u: jax.Array) -> jax.Array:
+def _natural(params: Sequence[Param], u: jax.Array, log: bool = False) -> jax.Array:
     return jnp.concatenate(
-        [to_natural(p, x) for p, x in zip(problem_params, split(problem_params, u), strict=True)]
+        [to_natural(p, x, log) for p, x in zip(params, split(params, u), strict=True)]
     )
 
 
-def _unconstrained(params: Sequence[Param], x: jax.Array) -> jax.Array:
+def _unconstrained(params: Sequence[Param], x: jax.Array, log: bool = False) -> jax.Array:
     return jnp.concatenate(
-        [to_unconstrained(p, v) for p, v in zip(params, split(params, x), strict=True)]
+        [to_unconstrained(p, v, log) for p, v in zip(params, split(params, x), strict=True)]
     )
+
+
+def _lower(params: Sequence[Param], log: bool, dtype: Any) -> jax.Array:
+    """The solved values' lower bounds: 0 for bounded parameters solved as they are."""
+    bounds = [lower_bound(p) if not log else -math.inf for p in params for _ in range(p.size)]
+    return jnp.asarray(bounds, dtype)
 
 
 def _plain_residuals(u: jax.Array, problem: _Problem) -> jax.Array:
-    return _residuals(_natural(problem.params, u), problem)
+    return _residuals(_natural(problem.params, u, problem.log), problem)
 
 
 # ------------------------------------------------------------- separable (VP) part
@@ -302,13 +317,55 @@ def _spd_solve(G: list[list[jax.Array]], b: list[jax.Array]) -> list[jax.Array]:
     return x
 
 
+NNLS_MAX_COLORS = 6
+
+
+def nnls_solve(G: list[list[jax.Array]], b: list[jax.Array], tie: Any = 0.0) -> list[jax.Array]:
+    """Nonnegative least squares ``min x^T G x - 2 b^T x`` over ``x >= 0`` for K <=
+    :data:`NNLS_MAX_COLORS` unknowns (each an array over channels), exactly, by
+    enumeration: the minimum is the unconstrained solution on its support, so it is the
+    cheapest feasible one among the 2^K supports (each solved with the rows and columns
+    outside it replaced by the identity); a larger support must be cheaper by more than
+    ``tie`` (rounding) to win over a smaller one. Traceable and vmappable; the derivative is
+    that of the chosen support's solve. More unknowns: the unconstrained solution (the
+    caller checks its sign)."""
+    K = len(b)
+    if K > NNLS_MAX_COLORS:
+        return _spd_solve(G, b)
+    best_cost = best = None
+    for mask in sorted(range(1, 2**K), key=lambda m: bin(m).count("1")):
+        on = [bool(mask >> k & 1) for k in range(K)]
+        Gs = [
+            [
+                G[i][j] if on[i] and on[j] else (jnp.ones_like(G[i][i]) if i == j else 0.0)
+                for j in range(K)
+            ]
+            for i in range(K)
+        ]
+        xs = _spd_solve(Gs, [b[k] if on[k] else jnp.zeros_like(b[k]) for k in range(K)])
+        xs = [x if on[k] else jnp.zeros_like(x) for k, x in enumerate(xs)]
+        feasible = functools.reduce(jnp.logical_and, [x >= 0 for x in xs])
+        cost = jnp.where(feasible, -sum(b[k] * xs[k] for k in range(K) if on[k]), jnp.inf)
+        if best is None:
+            best_cost, best = cost, xs
+        else:
+            # Supports in order of size: a tie (a color exactly 0 in a larger support)
+            # keeps the smaller one.
+            better = cost < best_cost - tie
+            best = [jnp.where(better, x, y) for x, y in zip(xs, best, strict=True)]
+            best_cost = jnp.where(better, cost, best_cost)
+    # x = 0 (the empty support) where no support is feasible with a lower cost than 0.
+    none = ~(best_cost < -tie)
+    return [jnp.where(none, 0.0, x) for x in best]
+
+
 def _separable(u_nonlinear: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:
     """Variable projection: the closed-form colors for given nonlinear parameters, and
     the residuals there. Color k's value in channel c multiplies basis ``B[k][:, c]``,
     so each channel is a K x K weighted least-squares problem, solved for all channels
     at once."""
     nonlinear = [p for k, p in enumerate(problem.params) if k not in problem.linear]
-    theta_n = _natural(nonlinear, u_nonlinear) if nonlinear else None
+    theta_n = _natural(nonlinear, u_nonlinear, problem.log) if nonlinear else None
     bases = _bases(theta_n, problem)
     K = len(problem.linear)
     pairs = [(k, j) for k in range(K) for j in range(k, K)]
@@ -317,7 +374,7 @@ def _separable(u_nonlinear: jax.Array, problem: _Problem) -> tuple[jax.Array, ja
         w = v.sqrt_w**2
         y = v.target - b
         prods = [w * B[k] * B[j] for k, j in pairs] + [w * B[k] * y for k in range(K)]
-        sums = sums + jnp.sum(jnp.stack(prods), axis=1)  # (M, C): one reduction
+        sums = sums + jnp.sum(jnp.stack([*prods, w * y * y]), axis=1)  # (M, C): one reduction
     gram = {pair: sums[m] for m, pair in enumerate(pairs)}
     # A tiny ridge keeps a color without any visible effect at 0 instead of NaN.
     top = jnp.max(jnp.stack([gram[k, k] for k in range(K)]), axis=0)
@@ -326,7 +383,9 @@ def _separable(u_nonlinear: jax.Array, problem: _Problem) -> tuple[jax.Array, ja
         [gram[min(k, j), max(k, j)] + (ridge if k == j else 0.0) for j in range(K)]
         for k in range(K)
     ]
-    theta = _spd_solve(G, [sums[len(pairs) + k] for k in range(K)])  # K arrays over C
+    # Supports that differ in cost by rounding only tie (the smaller one wins).
+    tie = 64 * jnp.finfo(top.dtype).eps * sums[-1]
+    theta = nnls_solve(G, [sums[len(pairs) + k] for k in range(K)], tie)  # K arrays over C
     res = []
     for (B, b), v in zip(bases, problem.views, strict=True):
         pred = b + sum(B[k] * theta[k] for k in range(K))
@@ -338,7 +397,7 @@ def _assemble(problem: _Problem, u_nonlinear: jax.Array, theta_l: jax.Array) -> 
     """Natural values of all parameters from the nonlinear (unconstrained) and linear
     (closed-form) parts, in the order of ``problem.params``."""
     nonlinear = [p for k, p in enumerate(problem.params) if k not in problem.linear]
-    theta_n = split(nonlinear, _natural(nonlinear, u_nonlinear)) if nonlinear else []
+    theta_n = split(nonlinear, _natural(nonlinear, u_nonlinear, problem.log)) if nonlinear else []
     theta_lin = split([problem.params[k] for k in problem.linear], theta_l)
     out, ni, li = [], 0, 0
     for k in range(len(problem.params)):
@@ -379,13 +438,25 @@ def _with_stored_jacobian(fn: Any) -> Any:
 
 
 def _run_solver(
-    fn: Any, solver: Any, y0: jax.Array, problem: _Problem, max_steps: int, stored: bool = False
+    fn: Any,
+    solver: Any,
+    y0: jax.Array,
+    problem: _Problem,
+    max_steps: int,
+    lower: jax.Array,
+    stored: bool = False,
 ):
-    if stored:
-        fn = _with_stored_jacobian(fn)
-    if isinstance(solver, optx.AbstractLeastSquaresSolver):
+    """Solve ``fn`` from ``y0``: bounds (``lower``) go to :class:`BoundedLevenbergMarquardt`
+    (others solve bounded parameters as logarithms and get ``-inf`` here)."""
+    if isinstance(solver, BoundedLevenbergMarquardt):
+        sol = optx.least_squares(
+            fn, solver, y0, problem, {"lower": lower}, max_steps=max_steps, throw=False
+        )
+    elif isinstance(solver, optx.AbstractLeastSquaresSolver):
+        fn = _with_stored_jacobian(fn) if stored else fn
         sol = optx.least_squares(fn, solver, y0, problem, max_steps=max_steps, throw=False)
     else:
+        fn = _with_stored_jacobian(fn) if stored else fn
 
         def loss(y: jax.Array, args: _Problem) -> jax.Array:
             r = fn(y, args)
@@ -408,8 +479,9 @@ def separable_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: in
     parts = split(problem.params, u0)
     un0 = jnp.concatenate([parts[k] for k in nonlinear]) if nonlinear else u0[:0]
     if nonlinear:
+        lower = _lower([problem.params[k] for k in nonlinear], problem.log, u0.dtype)
         un, result, steps = _run_solver(
-            lambda y, p: _separable(y, p)[0], solver, un0, problem, max_steps, stored=True
+            lambda y, p: _separable(y, p)[0], solver, un0, problem, max_steps, lower, stored=True
         )
     else:
         un, result, steps = un0, optx.RESULTS.successful, jnp.array(0)
@@ -424,8 +496,9 @@ def separable_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: in
 
 def plain_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
     """The plain solve over all parameters; natural values at the result."""
-    u, result, steps = _run_solver(_plain_residuals, solver, u0, problem, max_steps)
-    return _natural(problem.params, u), result, steps
+    lower = _lower(problem.params, problem.log, u0.dtype)
+    u, result, steps = _run_solver(_plain_residuals, solver, u0, problem, max_steps, lower)
+    return _natural(problem.params, u, problem.log), result, steps
 
 
 _solve_separable = eqx.filter_jit(separable_solve)
@@ -475,19 +548,25 @@ def _shininess_at(problem: _Problem) -> int | None:
     return sum(p.size for p in problem.params[:k])
 
 
-def _restart_helps(problem: _Problem, u: jax.Array, theta: jax.Array) -> bool:
-    """Whether a separable solve that ended invalid at ``theta`` (natural) is worth
-    restarting from ``u`` (unconstrained): unless its colors are all >= 0 (so the
-    clamp, not a wrong branch, broke the closed form) and the shininess of ``u`` lies
-    within one step of :data:`SHININESS_SCAN` of that of ``theta``, where a restart
-    runs into the same clamp. Only called where the scan ran (the shininess is free)."""
+def _restart_helps(
+    problem: _Problem, u: jax.Array, theta: jax.Array, valid: bool, scan: float, end: float
+) -> bool:
+    """Whether a separable solve that ended at ``theta`` (natural) is worth restarting
+    from ``u``, the best start of the shininess scan (``scan`` its closed-form sum of
+    squares, ``end`` that of ``theta``). Where the solve ended valid: when the scan fits
+    better (a start far from the truth can end where a zero specular leaves the
+    shininess without effect, or on a branch without highlight). Where it ended invalid
+    (the clamp broke the closed form): unless the scan's shininess lies within one step
+    of :data:`SHININESS_SCAN` of where the solve ended, where a restart runs into the
+    same clamp (a smooth-shaded mesh whose highlight vertices saturate, as in the demo).
+    Only called where the scan ran (the shininess is free)."""
+    if valid:
+        return bool(scan < end * (1 - 1e-6))
     at = _shininess_at(problem)
-    parts = split(problem.params, np.asarray(theta))
-    if any(np.any(parts[k] < 0) for k in problem.linear):
-        return True
     step = float(np.max(np.diff(np.log(SHININESS_SCAN))))
     s = float(theta[at])
-    return not (s > 0 and abs(float(u[at]) - math.log(s)) <= step)
+    start = float(u[at]) if problem.log else math.log(max(float(u[at]), 1e-300))
+    return not (s > 0 and abs(start - math.log(s)) <= step)
 
 
 def _scan_starts(problem: _Problem, u0: jax.Array) -> jax.Array | None:
@@ -496,7 +575,8 @@ def _scan_starts(problem: _Problem, u0: jax.Array) -> jax.Array | None:
     at = _shininess_at(problem)
     if at is None or not problem.linear:
         return None
-    grid = jnp.log(jnp.asarray(SHININESS_SCAN, u0.dtype))
+    grid = jnp.asarray(SHININESS_SCAN, u0.dtype)
+    grid = jnp.log(grid) if problem.log else grid
     return jnp.tile(u0, (len(SHININESS_SCAN), 1)).at[:, at].set(grid)
 
 
@@ -512,38 +592,45 @@ def scan_costs(problem: _Problem, starts: jax.Array) -> jax.Array:
     return jax.vmap(cost)(starts)
 
 
-def shininess_scan(problem: _Problem, u0: jax.Array) -> tuple[jax.Array, jax.Array]:
+def shininess_scan(
+    problem: _Problem, u0: jax.Array, theta: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """``u0`` with the shininess of :data:`SHININESS_SCAN` that fits best (colors in closed
-    form for each), and whether the scan applied and found a finite fit (traceable; ``u0``
-    itself where not)."""
+    form for each), whether the scan applied and found a finite fit, its sum of squares,
+    and that of the closed-form fit at ``theta`` (natural: where a solve ended).
+    Traceable; ``u0`` itself where the scan does not apply."""
     starts = _scan_starts(problem, u0)
     if starts is None:
-        return u0, jnp.array(False)
-    costs = scan_costs(problem, starts)
-    found = jnp.any(jnp.isfinite(costs))
-    return jnp.where(found, starts[jnp.argmin(costs)], u0), found
+        return u0, jnp.array(False), jnp.array(jnp.inf), jnp.array(jnp.inf)
+    u_end = _unconstrained(problem.params, theta, problem.log)
+    costs = scan_costs(problem, jnp.concatenate([starts, u_end[None]]))
+    found = jnp.any(jnp.isfinite(costs[:-1]))
+    best = jnp.argmin(costs[:-1])
+    return jnp.where(found, starts[best], u0), found, costs[best], costs[-1]
 
 
 _shininess_scan = eqx.filter_jit(shininess_scan)
 
 
 def _solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, separable: bool):
-    """The separable solve where it applies, finished by the plain solve where needed."""
+    """The separable solve where it applies, restarted from a shininess scan where that
+    fits better, finished by the plain solve where the closed form does not hold."""
     fell_back = False
     if separable:
         theta, result, steps, valid = _solve_separable(problem, u0, solver, max_steps)
-        if not bool(valid):
-            # Restart from the best shininess of a coarse scan (the closed form makes each
-            # candidate cheap): a start far below the truth can lead it astray. Not where
-            # the clamp broke the closed form and the scan points back to where the solve
-            # ended (a smooth-shaded mesh whose highlight vertices saturate, as in the demo).
-            restart, found = _shininess_scan(problem, u0)
-            if bool(found) and _restart_helps(problem, restart, theta):
+        if _shininess_at(problem) is not None:
+            restart, found, scan, end = _shininess_scan(problem, u0, theta)
+            if bool(found) and _restart_helps(
+                problem, restart, theta, bool(valid), float(scan), float(end)
+            ):
                 theta2, result2, steps2, valid2 = _solve_separable(
                     problem, restart, solver, max_steps
                 )
                 steps = steps + steps2
-                if bool(valid2):
+                better = bool(valid2) and (
+                    not bool(valid) or _rss(theta2, problem) < _rss(theta, problem)
+                )
+                if better:
                     theta, result, valid = theta2, result2, valid2
         if not bool(valid):
             # Finish with the plain solve from the separable result; if that does not
@@ -551,7 +638,7 @@ def _solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, separa
             # highlight from a shininess start far too low), also from the start, and
             # keep the better.
             fell_back = True
-            start = _unconstrained(problem.params, theta)
+            start = _unconstrained(problem.params, theta, problem.log)
             start = jnp.where(jnp.isfinite(start), start, u0)
             theta, result, more = _solve_plain(problem, start, solver, max_steps)
             steps = steps + more
@@ -570,12 +657,13 @@ def _solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, separa
 # --------------------------------------------------------------------------- public
 
 
-def default_solver(dtype: Any = None) -> optx.LevenbergMarquardt:
-    """Levenberg-Marquardt with a QR solve of each damped step, and tolerances that the
-    precision can reach (1e-10 relative in float64, 1e-6 in float32)."""
+def default_solver(dtype: Any = None) -> BoundedLevenbergMarquardt:
+    """Levenberg-Marquardt with lower bounds (:class:`BoundedLevenbergMarquardt`: colors,
+    attenuation, shininess and spot exponent can end exactly on 0), and tolerances that
+    the precision can reach (1e-10 relative in float64, 1e-6 in float32)."""
     if dtype is not None and jnp.dtype(dtype) == jnp.float32:
-        return optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8, linear_solver=lx.QR())
-    return optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12, linear_solver=lx.QR())
+        return BoundedLevenbergMarquardt(rtol=1e-6, atol=1e-8)
+    return BoundedLevenbergMarquardt(rtol=1e-10, atol=1e-12)
 
 
 def srgb_to_linear(v: np.ndarray) -> np.ndarray:
@@ -775,9 +863,12 @@ def fit(
         views=tuple(p[0] for p in prepared),
         params=params,
         linear=colors,
+        log=not isinstance(solver, BoundedLevenbergMarquardt),
     )
     quantum = max(p[1] for p in prepared)
-    u0 = jnp.asarray(_unconstrained(params, jnp.asarray(initial(first, params), dtype)), dtype)
+    u0 = jnp.asarray(
+        _unconstrained(params, jnp.asarray(initial(first, params), dtype), problem.log), dtype
+    )
     with _precision(dtype), _CompileClock() as clock:
         t0 = time.perf_counter()
         theta, result, steps, fell_back = _solve(problem, u0, solver, max_steps, use_separable)
@@ -892,13 +983,6 @@ def _coarse_to_fine(views: list[View], free: Any, solver: Any, levels: int, **kw
 # --------------------------------------------------------------------- uncertainty
 
 
-def _status_name(result: Any) -> str:
-    for name in STATUS_NAMES:
-        if hasattr(optx.RESULTS, name) and bool(_is_result(result, name)):
-            return name
-    return "unknown"
-
-
 def uncertainty(
     params: Sequence[Param],
     s: np.ndarray,
@@ -954,6 +1038,45 @@ def uncertainty(
     }
 
 
+def _residual_images(problem: _Problem, r: np.ndarray) -> list[np.ndarray]:
+    """The weighted residuals as images ``(H, W, C)`` per view, NaN where unused."""
+    out, k = [], 0
+    for v in problem.views:
+        n, c = np.shape(v.target)
+        rv = r[k : k + n * c].reshape(n, c).copy()
+        k += n * c
+        rv[np.asarray(v.sqrt_w) <= 0] = np.nan
+        h, w = v.scene.viewport.height, v.scene.viewport.width
+        image = np.full((h * w, c), np.nan)
+        image[np.asarray(v.frags.pixels)] = rv
+        out.append(image.reshape(h, w, c))
+    return out
+
+
+RENDER_ROUNDING = 256
+
+
+def _floor(problem: _Problem, quantum: float) -> float:
+    """The residuals' floor: the targets' quantization, or the rounding of a render in
+    the targets' and the solve's precision (:data:`RENDER_ROUNDING` units in the last
+    place, uniform), whichever is larger. Residuals below it are rounding."""
+    v = problem.views[0]
+    eps = float(np.finfo(np.asarray(v.target).dtype).eps)
+    top = max(
+        1.0, max(float(np.max(np.abs(np.asarray(w.target)), initial=0)) for w in problem.views)
+    )
+    return max(quantum, RENDER_ROUNDING * eps * top / math.sqrt(12))
+
+
+def at_bound(params: Sequence[Param], theta: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    """Which fitted numbers sit exactly on their lower bound (0), and the names of the
+    parameters all of whose numbers do."""
+    lower = np.array([lower_bound(q) for q in params for _ in range(q.size)])
+    on = theta <= lower
+    names = [q.name for q, part in zip(params, split(params, on), strict=True) if np.all(part)]
+    return on, names
+
+
 def _report(
     problem: _Problem,
     views: list[View],
@@ -973,47 +1096,70 @@ def _report(
 ) -> FitResult:
     theta = np.asarray(theta, dtype=np.float64)
     used = np.concatenate([np.asarray(v.sqrt_w).reshape(-1) > 0 for v in problem.views])
+    images = _residual_images(problem, r)
     r, J = r[used], J[used]
     n, p = J.shape
-    status = _status_name(result)
+    status = status_name(result)
     finite = bool(np.all(np.isfinite(theta)) and np.all(np.isfinite(J)) and np.all(np.isfinite(r)))
     if not finite:  # never hand back NaN: report the start instead
         theta = np.asarray(initial(views[0].scene, params), dtype=np.float64)
         J = np.nan_to_num(J)
         r = np.nan_to_num(r)
         status = "nonfinite" if status == "successful" else status
+    if n == 0:
+        status = "no_information"
+        theta = np.asarray(initial(views[0].scene, params), dtype=np.float64)
     rss = float(r @ r)
     rms = math.sqrt(rss / n) if n else float("nan")
-    dof = max(n - p, 1)
+    # Numbers on their bound are fixed there: the rest is fitted (and uncertain) given them.
+    bound, bound_names = at_bound(params, theta)
+    if n == 0:
+        bound, bound_names = np.zeros(p, bool), []
+    inner = ~bound
+    dof = max(n - int(np.sum(inner)), 1)
     if noise is not None:
         sigma, source = float(noise), "given"
     else:
         sigma, source = math.sqrt(rss / dof) if n else 0.0, "residuals"
     sigma_id = max(sigma, quantum)  # for identifiability: never below the quantization
     scale = np.maximum(np.abs(theta), 1e-3)
-    Js = J * scale
+    Js = (J * scale)[:, inner]
+    inner_params = _sub_params(params, inner)
     if n == 0 or not np.any(Js):
-        s = np.zeros(p)
-        Vt = np.eye(p)
+        s = np.zeros(Js.shape[1])
+        Vt = np.eye(Js.shape[1])
     else:
         # The singular values and vectors of Js from those of its p x p QR factor.
         _, s, Vt = np.linalg.svd(np.linalg.qr(Js, mode="r"), full_matrices=False)
     target_eps = float(np.finfo(np.asarray(problem.views[0].target).dtype).eps)
-    u = uncertainty(params, s, Vt, scale, sigma, sigma_id, tolerance, target_eps)
-    err, cov, corr, undetermined = u["errors"], u["covariance"], u["correlation"], u["undetermined"]
+    u = uncertainty(inner_params, s, Vt, scale[inner], sigma, sigma_id, tolerance, target_eps)
+    err = np.full(p, np.inf)
+    err[inner] = u["errors"]
+    cov = np.zeros((p, p))
+    cov[np.ix_(inner, inner)] = u["covariance"]
+    corr = np.eye(p)
+    corr[np.ix_(inner, inner)] = u["correlation"]
+    undetermined = [[n_.split("#", 1)[0] for n_ in g] for g in u["undetermined"]]
+    undetermined = [list(dict.fromkeys(g)) for g in undetermined]
     rank, cond = u["rank"], u["condition_number"]
+    misfit, quality = verdict(
+        rss, n, n - rank, sigma if noise is not None else None, _floor(problem, quantum), images
+    )
     comp_names = [c for q in params for c in q.components]
-    report = [_explain(g, len(views)) for g in undetermined]
+    report = []
     if n == 0:
-        report.insert(
-            0,
+        report.append(
             "no pixel carries information: every covered pixel is saturated, "
-            "masked or not finite in the targets",
+            "masked or not finite in the targets; the values are the start"
         )
+    if misfit:
+        report.append(verdict_sentence(quality, noise is not None))
+    report += [f"{name} is 0 at its bound: {_absent(name)}" for name in bound_names]
+    report += [_explain(g, len(views), bound_names) for g in undetermined]
     if fell_back:
         report.append(
-            "the closed-form colors did not hold here (the clamp is active on pixels used, or "
-            "a color came out negative), so the plain solve over all parameters finished"
+            "the closed-form colors did not hold here (the clamp is active on pixels used), "
+            "so the plain solve over all parameters finished"
         )
     fitted = []
     for v in views:
@@ -1043,6 +1189,9 @@ def _report(
         condition_number=cond,
         singular_values=s,
         undetermined=undetermined,
+        at_bound=bound_names,
+        misfit=misfit,
+        fit_quality=quality,
         report=report,
         method=method,
         seconds=seconds,
@@ -1050,8 +1199,37 @@ def _report(
     )
 
 
-def _explain(group: list[str], n_views: int) -> str:
+def _sub_params(params: Sequence[Param], keep: np.ndarray) -> list[Param]:
+    """One parameter per kept number (named ``name#k`` where a color keeps some of its
+    channels), for :func:`uncertainty` over the numbers not on a bound."""
+    out, k = [], 0
+    for q in params:
+        part = keep[k : k + q.size]
+        k += q.size
+        if np.all(part):
+            out.append(q)
+        elif np.any(part):
+            out += [Param(f"{q.name}#{j}", 1, q.kind) for j in np.flatnonzero(part)]
+    return out
+
+
+def _absent(name: str) -> str:
+    key = name.rsplit(".", 1)[1]
+    if key in ("ambient", "diffuse", "specular", "emission"):
+        return f"these images show no {key} term"
+    if key.endswith("_attenuation"):
+        return "the light's intensity shows no such fall-off with distance"
+    if key == "spot_exponent":
+        return "the spotlight is uniform inside its cone"
+    if key == "shininess":
+        return "the highlight is uniform where lit (0^0 = 1)"
+    return "its smallest allowed value fits best"
+
+
+def _explain(group: list[str], n_views: int, bound: Sequence[str] = ()) -> str:
     """A plain sentence about one undetermined group of parameters."""
+    if group == ["material.shininess"] and "material.specular" in bound:
+        return "material.shininess: undetermined, it has no effect while material.specular is 0"
     att = [g for g in group if g.endswith("_attenuation")]
     colors = [
         g for g in group if g.rsplit(".", 1)[1] in ("ambient", "diffuse", "specular", "emission")

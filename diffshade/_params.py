@@ -5,14 +5,17 @@ A free parameter is named as on the command line: ``material.diffuse``,
 RGB part (3 numbers; alpha stays fixed) or one number in mono, a light position as its
 xyz (w stays fixed), everything else as one number.
 
-Each is solved in an unconstrained space that matches its valid range: colors,
-attenuation coefficients, shininess and the spot exponent are >= 0 and solved as
-``log``; positions are unbounded. A start on the boundary (a value of exactly 0) is
-moved inside to :data:`BOUNDARY_OFFSET`, so its logarithm is finite.
+Colors, attenuation coefficients, shininess and the spot exponent are >= 0; positions
+are unbounded. The default solver handles the bound itself, so these are solved as
+they are and can end exactly on 0 (:func:`lower_bound`); for an optimistix solver
+without bounds they are solved as ``log``. A start on the boundary (a value of exactly
+0) is moved inside to :data:`BOUNDARY_OFFSET`, so its logarithm is finite and the
+parameters that it multiplies have an effect at the start.
 """
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
@@ -146,14 +149,21 @@ def resolve(scene: Scene, free: Any) -> tuple[Param, ...]:
     return tuple(param(scene, n) for n in names)
 
 
-def to_unconstrained(p: Param, x: jax.Array) -> jax.Array:
-    if p.kind == "position":
+def lower_bound(p: Param) -> float:
+    """The lower end of ``p``'s range: 0, or minus infinity for a position."""
+    return -math.inf if p.kind == "position" else 0.0
+
+
+def to_unconstrained(p: Param, x: jax.Array, log: bool = True) -> jax.Array:
+    """The solved value of ``x``: its logarithm for a bounded parameter where ``log`` (for
+    solvers without bounds), else ``x`` itself."""
+    if p.kind == "position" or not log:
         return x
     return jnp.log(jnp.maximum(x, BOUNDARY_OFFSET))
 
 
-def to_natural(p: Param, u: jax.Array) -> jax.Array:
-    if p.kind == "position":
+def to_natural(p: Param, u: jax.Array, log: bool = True) -> jax.Array:
+    if p.kind == "position" or not log:
         return u
     return jnp.exp(u)
 

@@ -1,0 +1,185 @@
+"""The default least-squares solver: Levenberg-Marquardt with lower bounds, lean steps.
+
+:class:`BoundedLevenbergMarquardt` is an optimistix least-squares solver (pass it to
+``optx.least_squares``; bounds go in ``options={"lower": ...}``, a pytree like ``y``
+with ``-inf`` where a parameter is unbounded). Each step:
+
+1. forms the Jacobian ``J`` of the residuals once (forward mode, one column per
+   unknown), then only what the step needs from it: ``H = J^T J`` and ``g = J^T r``
+   (small, dense: the fit's unknowns are a handful);
+2. fixes the unknowns that sit on their bound with the gradient pointing out of the
+   feasible set (``y_i = lower_i`` and ``g_i > 0``), and those without any effect on
+   the residuals (a zero column of ``J``, such as the shininess of a zero specular);
+3. solves Marquardt's damped system ``(H + lambda diag(H)) s = -g`` over the other
+   unknowns (a Cholesky factorization of a p x p matrix, with column scaling through
+   ``diag(H)``), and projects ``y + s`` onto the bounds;
+4. accepts the step when the residuals' sum of squares falls by a fraction of what
+   the linear model predicts for the projected step (gain ratio), and updates the
+   damping as Nielsen (1999) does: down after a good step, doubling up after each
+   rejected one.
+
+A parameter whose best value is its bound therefore ends *exactly* on it, in a few
+steps, with a nonzero derivative there: a logarithm would put the bound at minus
+infinity. It stops when the last accepted step changed ``y`` and every residual by
+less than ``atol + rtol * |.|`` (optimistix's Cauchy test), or when the next step
+would be that small.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+from jax.flatten_util import ravel_pytree
+
+
+class _State(eqx.Module):
+    y: jax.Array  # flat, last accepted
+    r: jax.Array  # residuals there (flat)
+    H: jax.Array  # J^T J there
+    g: jax.Array  # J^T r there
+    lam: jax.Array
+    nu: jax.Array
+    step: jax.Array  # the next step's proposal (flat, projected)
+    terminate: jax.Array
+    result: optx.RESULTS
+    aux: Any
+
+
+def _linearize(fn: Callable, y: jax.Array, unravel: Callable, args: Any):
+    """Residuals (flat), J^T J, J^T r and aux at flat ``y``: one primal pass and one
+    tangent per unknown (``jacfwd``), reduced at once."""
+
+    def flat(y_flat: jax.Array):
+        out, aux = fn(unravel(y_flat), args)
+        r, _ = ravel_pytree(out)
+        return r, (r, aux)
+
+    J, (r, aux) = jax.jacfwd(flat, has_aux=True)(y)
+    finite = jnp.all(jnp.isfinite(J)) & jnp.all(jnp.isfinite(r))
+    J = jnp.where(jnp.isfinite(J), J, 0.0)
+    return r, J.T @ J, J.T @ jnp.where(jnp.isfinite(r), r, 0.0), aux, finite
+
+
+class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
+    """Levenberg-Marquardt with lower bounds and Marquardt scaling (see the module
+    docstring). ``rtol`` and ``atol`` as for optimistix's solvers; bounds through
+    ``options={"lower": ...}``."""
+
+    rtol: float
+    atol: float
+    norm: Callable = optx.max_norm
+    initial_damping: float = 1e-3
+
+    def _propose(self, y, H, g, lam, lower):
+        p = y.shape[0]
+        d = jnp.diag(H)
+        scale = jnp.max(d)
+        # Fixed: no effect on the residuals, or on the bound and pushed outwards.
+        inert = d <= 1e-12 * scale + jnp.finfo(d.dtype).tiny
+        pinned = (y <= lower) & (g > 0)
+        free = ~(inert | pinned)
+        both = free[:, None] & free[None, :]
+        A = jnp.where(both, H + lam * jnp.diag(d), 0.0) + jnp.diag(jnp.where(free, 0.0, 1.0))
+        rhs = jnp.where(free, -g, 0.0)
+        # A is symmetric positive definite on the free block (H is positive semidefinite,
+        # lam diag(H) > 0 there), the identity elsewhere.
+        L = jnp.linalg.cholesky(A)
+        s = jax.scipy.linalg.cho_solve((L, True), rhs)
+        s = jnp.where(free & jnp.all(jnp.isfinite(s)), s, 0.0)
+        del p
+        return jnp.maximum(y + s, lower) - y
+
+    def _small(self, y, s):
+        return self.norm(s / (self.atol + self.rtol * jnp.abs(y))) < 1
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        del f_struct, aux_struct, tags
+        y_flat, unravel = ravel_pytree(y)
+        lower = _lower(options, y, y_flat)
+        y_flat = jnp.maximum(y_flat, lower)
+        r, H, g, aux, finite = _linearize(fn, y_flat, unravel, args)
+        lam = jnp.asarray(self.initial_damping, y_flat.dtype)
+        step = self._propose(y_flat, H, g, lam, lower)
+        return _State(
+            y=y_flat,
+            r=r,
+            H=H,
+            g=g,
+            lam=lam,
+            nu=jnp.asarray(2.0, y_flat.dtype),
+            step=step,
+            terminate=self._small(y_flat, step) | ~finite,
+            result=optx.RESULTS.where(finite, optx.RESULTS.successful, optx.RESULTS.nonfinite),
+            aux=aux,
+        )
+
+    def step(self, fn, y, args, options, state, tags):
+        del tags
+        _, unravel = ravel_pytree(y)
+        lower = _lower(options, y, state.y)
+        s = state.step
+        y_t = state.y + s
+        r_t, H_t, g_t, aux_t, finite = _linearize(fn, y_t, unravel, args)
+        cost = 0.5 * jnp.sum(state.r**2)
+        cost_t = 0.5 * jnp.sum(r_t**2)
+        predicted = -(state.g @ s + 0.5 * s @ (state.H @ s))
+        rho = (cost - cost_t) / jnp.where(predicted > 0, predicted, 1.0)
+        accept = finite & (predicted > 0) & (cost_t <= cost) & (rho > 1e-4)
+        # Nielsen's damping update.
+        lam = jnp.where(
+            accept,
+            state.lam * jnp.maximum(1 / 3, 1 - (2 * rho - 1) ** 3),
+            state.lam * state.nu,
+        )
+        nu = jnp.where(accept, 2.0, 2 * state.nu).astype(state.nu.dtype)
+        keep = lambda new, old: jnp.where(accept, new, old)
+        y_n, r_n, H_n, g_n = (
+            keep(y_t, state.y),
+            keep(r_t, state.r),
+            keep(H_t, state.H),
+            keep(g_t, state.g),
+        )
+        aux = jax.tree.map(keep, aux_t, state.aux)
+        nxt = self._propose(y_n, H_n, g_n, lam, lower)
+        f_scale = self.atol + self.rtol * jnp.abs(state.r)
+        cauchy = self._small(y_t, s) & (self.norm(jnp.abs(r_t - state.r) / f_scale) < 1)
+        # Stop after an accepted step that changed little, or when the next one would
+        # move nothing; a step that keeps being rejected with a negligible size (a
+        # minimum the linear model cannot improve on) also ends the solve.
+        terminate = (accept & (cauchy | self._small(y_n, nxt))) | (
+            ~accept & self._small(y_n, nxt) & (lam > 1e8)
+        )
+        new = _State(
+            y=y_n,
+            r=r_n,
+            H=H_n,
+            g=g_n,
+            lam=lam.astype(state.lam.dtype),
+            nu=nu,
+            step=nxt,
+            terminate=terminate,
+            result=optx.RESULTS.successful,
+            aux=aux,
+        )
+        return unravel(y_n), new, aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        del fn, y, args, options, tags
+        return state.terminate, state.result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        del fn, args, options, state, tags, result
+        return y, aux, {}
+
+
+def _lower(options: dict | None, y: Any, y_flat: jax.Array) -> jax.Array:
+    lower = (options or {}).get("lower")
+    if lower is None:
+        return jnp.full_like(y_flat, -jnp.inf)
+    flat, _ = ravel_pytree(jax.tree.map(lambda a, b: jnp.broadcast_to(a, jnp.shape(b)), lower, y))
+    return flat.astype(y_flat.dtype)

@@ -1,0 +1,142 @@
+"""Does the model explain the images? The verdict on a fit, from its residuals.
+
+Two tests at level :data:`ALPHA` (1%):
+
+- **Chi-squared**, where the noise sigma is given: ``chi2 = RSS / (sigma^2 + q^2)`` on
+  ``n - rank`` degrees of freedom (q: the targets' quantization, a floor under the
+  noise), with its upper tail probability. Wilson and Hilferty's cube-root normal
+  approximation gives the tail; for the tens of thousands of degrees of freedom of an
+  image it is exact to many digits.
+- **Residual correlation**, needing no noise level: Moran's I of the residuals over
+  the pairs of horizontally and vertically neighbouring pixels used (per channel and
+  view, pooled). Independent noise gives I near ``-1/(n-1)``; a model that cannot
+  follow the image leaves smooth, structured residuals and a large positive I. Its
+  one-sided p-value is from I's null distribution under normality (Cliff and Ord's
+  moments), as a normal deviate.
+
+Residuals at or below the targets' floor (their rounding: 8-bit steps, float
+precision) are never a misfit: rounding a smooth image is itself smooth, and says
+nothing about the model. The fit is called a misfit when the residuals exceed that
+floor (a chi-squared test against it) and either test rejects.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+ALPHA = 0.01
+
+
+def chi2_sf(x: float, k: float) -> float:
+    """P(X > x) for X ~ chi-squared with ``k`` degrees of freedom (Wilson-Hilferty)."""
+    if k <= 0 or not math.isfinite(x):
+        return 0.0 if x > 0 else 1.0
+    if x <= 0:
+        return 1.0
+    c = 2.0 / (9.0 * k)
+    z = ((x / k) ** (1.0 / 3.0) - (1.0 - c)) / math.sqrt(c)
+    return 0.5 * math.erfc(z / math.sqrt(2.0))
+
+
+def moran(residuals: Sequence[np.ndarray]) -> tuple[float | None, float | None]:
+    """Moran's I over neighbouring pixels, and its one-sided (positive correlation)
+    p-value. ``residuals``: images ``(H, W, C)``, NaN where a sample is not used."""
+    num = 0.0
+    ss = 0.0
+    n = 0
+    m = 0
+    deg2 = 0.0
+    total = 0.0
+    for e in residuals:
+        used = np.isfinite(e)
+        total += float(np.sum(e[used]))
+        n += int(np.sum(used))
+    if n < 3:
+        return None, None
+    mean = total / n
+    for e in residuals:
+        z = np.where(np.isfinite(e), e - mean, np.nan)
+        used = np.isfinite(z)
+        zz = np.where(used, z, 0.0)
+        ss += float(np.sum(zz * zz))
+        right = used[:, 1:] & used[:, :-1]
+        down = used[1:] & used[:-1]
+        num += float(np.sum((zz[:, 1:] * zz[:, :-1])[right]))
+        num += float(np.sum((zz[1:] * zz[:-1])[down]))
+        m += int(np.sum(right) + np.sum(down))
+        deg = np.zeros(z.shape)
+        deg[:, 1:] += right
+        deg[:, :-1] += right
+        deg[1:] += down
+        deg[:-1] += down
+        deg2 += float(np.sum(deg[used] ** 2))
+    if m == 0 or ss <= 0:
+        return None, None
+    s0 = 2.0 * m
+    s1 = 4.0 * m
+    s2 = 4.0 * deg2
+    value = (n / s0) * (2.0 * num) / ss
+    mean_i = -1.0 / (n - 1)
+    var = (n * n * s1 - n * s2 + 3 * s0 * s0) / ((n * n - 1) * s0 * s0) - mean_i**2
+    if var <= 0:
+        return value, None
+    z = (value - mean_i) / math.sqrt(var)
+    return value, 0.5 * math.erfc(z / math.sqrt(2.0))
+
+
+def verdict(
+    rss: float,
+    n: int,
+    dof: int,
+    noise: float | None,
+    floor: float,
+    residual_images: Sequence[np.ndarray],
+) -> tuple[bool | None, dict]:
+    """``misfit`` (None where no sample is used) and the ``fit_quality`` figures:
+    ``chi2_per_dof`` and ``chi2_p`` (None without a given noise), ``residual_correlation``
+    and ``correlation_p`` (None where no neighbours are used), ``floor_p`` (the
+    chi-squared tail of the residuals against the floor alone)."""
+    quality: dict = {
+        "chi2_per_dof": None,
+        "chi2_p": None,
+        "residual_correlation": None,
+        "correlation_p": None,
+        "alpha": ALPHA,
+    }
+    if n == 0:
+        return None, quality
+    dof = max(dof, 1)
+    if noise is not None:
+        chi2 = rss / (noise**2 + floor**2)
+        quality["chi2_per_dof"] = chi2 / dof
+        quality["chi2_p"] = chi2_sf(chi2, dof)
+    quality["residual_correlation"], quality["correlation_p"] = moran(residual_images)
+    above_floor = floor <= 0 or chi2_sf(rss / floor**2, dof) < ALPHA
+    rejected = (quality["chi2_p"] is not None and quality["chi2_p"] < ALPHA) or (
+        quality["correlation_p"] is not None and quality["correlation_p"] < ALPHA
+    )
+    return bool(above_floor and rejected), quality
+
+
+def sentence(quality: dict, noise_given: bool) -> str:
+    """The report's sentence for a misfit, with the figures."""
+    parts = []
+    if quality["residual_correlation"] is not None:
+        parts.append(
+            f"neighbouring residuals correlate (Moran's I {quality['residual_correlation']:.3g}, "
+            f"p = {quality['correlation_p']:.2g})"
+        )
+    if noise_given and quality["chi2_per_dof"] is not None:
+        parts.append(
+            f"chi-squared per degree of freedom {quality['chi2_per_dof']:.3g} "
+            f"(p = {quality['chi2_p']:.2g}) for the noise given"
+        )
+    return (
+        "the model does not explain these images: "
+        + " and ".join(parts)
+        + f", at the {ALPHA:g} level; the standard errors assume that it does and are "
+        "not trustworthy"
+    )
