@@ -895,6 +895,7 @@ def fit(
         use_separable,
         noise,
         quantum,
+        rounding_floor([v.image for v in views], quantum, dtype),
         tolerance,
         seconds,
         compile_seconds,
@@ -1056,15 +1057,18 @@ def _residual_images(problem: _Problem, r: np.ndarray) -> list[np.ndarray]:
 RENDER_ROUNDING = 256
 
 
-def _floor(problem: _Problem, quantum: float) -> float:
+def rounding_floor(images: Sequence[Any], quantum: float, dtype: Any) -> float:
     """The residuals' floor: the targets' quantization, or the rounding of a render in
     the targets' and the solve's precision (:data:`RENDER_ROUNDING` units in the last
     place, uniform), whichever is larger. Residuals below it are rounding."""
-    v = problem.views[0]
-    eps = float(np.finfo(np.asarray(v.target).dtype).eps)
-    top = max(
-        1.0, max(float(np.max(np.abs(np.asarray(w.target)), initial=0)) for w in problem.views)
-    )
+    eps = float(np.finfo(dtype).eps)
+    top = 1.0
+    for image in images:
+        a = np.asarray(image)
+        if np.issubdtype(a.dtype, np.floating):
+            eps = max(eps, float(np.finfo(a.dtype).eps))
+            finite = np.abs(a[np.isfinite(a)])
+            top = max(top, float(finite.max()) if finite.size else 1.0)
     return max(quantum, RENDER_ROUNDING * eps * top / math.sqrt(12))
 
 
@@ -1090,6 +1094,7 @@ def _report(
     separable: bool,
     noise: float | None,
     quantum: float,
+    floor: float,
     tolerance: float,
     seconds: float,
     compile_seconds: float,
@@ -1142,9 +1147,7 @@ def _report(
     undetermined = [[n_.split("#", 1)[0] for n_ in g] for g in u["undetermined"]]
     undetermined = [list(dict.fromkeys(g)) for g in undetermined]
     rank, cond = u["rank"], u["condition_number"]
-    misfit, quality = verdict(
-        rss, n, n - rank, sigma if noise is not None else None, _floor(problem, quantum), images
-    )
+    misfit, quality = verdict(rss, n, n - rank, sigma if noise is not None else None, floor, images)
     comp_names = [c for q in params for c in q.components]
     report = []
     if n == 0:
