@@ -50,6 +50,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
+from ._engine import SHININESS_SCAN, drive, shininess_index
 from ._geometry import Fragments, MeshFragments
 from ._params import (
     Param,
@@ -66,6 +67,7 @@ from ._render import fragments as compute_fragments
 from ._render import shade_samples
 from ._scene import Scene, cast
 from ._solver import BoundedLevenbergMarquardt
+from ._status import codes as status_code
 from ._status import names as _status_names
 from ._status import status_name
 from ._verdict import sentence as verdict_sentence
@@ -536,37 +538,8 @@ def _rss(theta: jax.Array, problem: _Problem) -> float:
     return float(_rss_jit(theta, problem))
 
 
-SHININESS_SCAN = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
-
-
 def _shininess_at(problem: _Problem) -> int | None:
-    """Where the shininess sits in the parameter vector (None: not free)."""
-    names = [p.name for p in problem.params]
-    if "material.shininess" not in names:
-        return None
-    k = names.index("material.shininess")
-    return sum(p.size for p in problem.params[:k])
-
-
-def _restart_helps(
-    problem: _Problem, u: jax.Array, theta: jax.Array, valid: bool, scan: float, end: float
-) -> bool:
-    """Whether a separable solve that ended at ``theta`` (natural) is worth restarting
-    from ``u``, the best start of the shininess scan (``scan`` its closed-form sum of
-    squares, ``end`` that of ``theta``). Where the solve ended valid: when the scan fits
-    better (a start far from the truth can end where a zero specular leaves the
-    shininess without effect, or on a branch without highlight). Where it ended invalid
-    (the clamp broke the closed form): unless the scan's shininess lies within one step
-    of :data:`SHININESS_SCAN` of where the solve ended, where a restart runs into the
-    same clamp (a smooth-shaded mesh whose highlight vertices saturate, as in the demo).
-    Only called where the scan ran (the shininess is free)."""
-    if valid:
-        return bool(scan < end * (1 - 1e-6))
-    at = _shininess_at(problem)
-    step = float(np.max(np.diff(np.log(SHININESS_SCAN))))
-    s = float(theta[at])
-    start = float(u[at]) if problem.log else math.log(max(float(u[at]), 1e-300))
-    return not (s > 0 and abs(start - math.log(s)) <= step)
+    return shininess_index(problem.params)
 
 
 def _scan_starts(problem: _Problem, u0: jax.Array) -> jax.Array | None:
@@ -612,46 +585,45 @@ def shininess_scan(
 _shininess_scan = eqx.filter_jit(shininess_scan)
 
 
+class _Single:
+    """The engine's runner for one item (``ds.fit``): each phase one jitted solve."""
+
+    def __init__(self, problem: _Problem, solver: Any, max_steps: int) -> None:
+        self.problem, self.solver, self.max_steps = problem, solver, max_steps
+        self.params, self.log = problem.params, problem.log
+        self.dtype = problem.views[0].target.dtype
+
+    def _u(self, u: np.ndarray) -> jax.Array:
+        return jnp.asarray(u[0], self.dtype)
+
+    def separable(self, rows: np.ndarray, u: np.ndarray) -> tuple:
+        theta, result, steps, valid = _solve_separable(
+            self.problem, self._u(u), self.solver, self.max_steps
+        )
+        return _rows(theta, status_code(result), steps, valid)
+
+    def plain(self, rows: np.ndarray, u: np.ndarray) -> tuple:
+        theta, result, steps = _solve_plain(self.problem, self._u(u), self.solver, self.max_steps)
+        return _rows(theta, status_code(result), steps)
+
+    def scan(self, rows: np.ndarray, u: np.ndarray, theta: np.ndarray) -> tuple:
+        out = _shininess_scan(self.problem, self._u(u), jnp.asarray(theta[0], self.dtype))
+        return _rows(*out)
+
+    def rss(self, rows: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        return np.array([_rss(jnp.asarray(theta[0], self.dtype), self.problem)])
+
+
+def _rows(*arrays: Any) -> tuple:
+    """Results of one solve as rows of a batch of one."""
+    return tuple(np.asarray(a)[None] for a in arrays)
+
+
 def _solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, separable: bool):
-    """The separable solve where it applies, restarted from a shininess scan where that
-    fits better, finished by the plain solve where the closed form does not hold."""
-    fell_back = False
-    if separable:
-        theta, result, steps, valid = _solve_separable(problem, u0, solver, max_steps)
-        if _shininess_at(problem) is not None:
-            restart, found, scan, end = _shininess_scan(problem, u0, theta)
-            if bool(found) and _restart_helps(
-                problem, restart, theta, bool(valid), float(scan), float(end)
-            ):
-                theta2, result2, steps2, valid2 = _solve_separable(
-                    problem, restart, solver, max_steps
-                )
-                steps = steps + steps2
-                better = bool(valid2) and (
-                    not bool(valid) or _rss(theta2, problem) < _rss(theta, problem)
-                )
-                if better:
-                    theta, result, valid = theta2, result2, valid2
-        if not bool(valid):
-            # Finish with the plain solve from the separable result; if that does not
-            # succeed (the separable solve can wander off, e.g. to a branch without
-            # highlight from a shininess start far too low), also from the start, and
-            # keep the better.
-            fell_back = True
-            start = _unconstrained(problem.params, theta, problem.log)
-            start = jnp.where(jnp.isfinite(start), start, u0)
-            theta, result, more = _solve_plain(problem, start, solver, max_steps)
-            steps = steps + more
-            if not bool(result == optx.RESULTS.successful):
-                other = _solve_plain(problem, u0, solver, max_steps)
-                steps = steps + other[2]
-                if _rss(other[0], problem) < _rss(theta, problem) or bool(
-                    other[1] == optx.RESULTS.successful
-                ):
-                    theta, result = other[0], other[1]
-    else:
-        theta, result, steps = _solve_plain(problem, u0, solver, max_steps)
-    return jax.block_until_ready((theta, result, steps, fell_back))
+    """The engine's phases (``_engine.drive``) for one item."""
+    out = drive(_Single(problem, solver, max_steps), np.asarray(u0, np.float64)[None], separable)
+    theta = jnp.asarray(out["theta"][0], problem.views[0].target.dtype)
+    return theta, int(out["code"][0]), int(out["steps"][0]), bool(out["fell_back"][0])
 
 
 # --------------------------------------------------------------------------- public

@@ -32,6 +32,10 @@ def names() -> list[str]:
 
 
 def status_name(result: Any) -> str:
-    """A result's name (``successful``, ``nonlinear_max_steps_reached``, ...): only at
+    """A result's (or a code's) name (``successful``, ``nonlinear_max_steps_reached``, ...): only at
     the edge, for reports and JSON."""
+    if isinstance(result, int | np.integer) or (
+        isinstance(result, np.ndarray) and np.issubdtype(result.dtype, np.integer)
+    ):
+        return names()[int(result)]
     return names()[int(np.asarray(codes(result)))]
