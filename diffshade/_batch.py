@@ -28,30 +28,32 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
+from ._engine import MAX_STEPS, SUCCESSFUL, drive, to_solved
 from ._fit import (
-    STATUS_NAMES,
+    FitResult,
     View,
     _CompileClock,
     _natural,
     _precision,
     _prepare,
     _Problem,
+    _report,
     _residuals,
-    _unconstrained,
+    _sum_of_squares,
     _View,
-    by_name,
     closed_form_colors,
     default_solver,
-    make_solver,
+    jacobian,
     plain_solve,
+    rounding_floor,
     separable_solve,
     shininess_scan,
-    uncertainty,
 )
 from ._params import BOUNDARY_OFFSET, Param, initial, param, put, resolve
 from ._scene import Scene
+from ._solver import BoundedLevenbergMarquardt
+from ._status import codes as status_code
 
 
 @dataclasses.dataclass
@@ -72,6 +74,7 @@ class BatchResult:
     start: np.ndarray
     undetermined: list[list[list[str]]]
     items: list[dict]
+    results: list[Any]
     seconds: float
     compile_seconds: float
     devices: int
@@ -119,7 +122,7 @@ def _one(
     separable: bool,
     plain: bool,
 ):
-    """One item's solve (vmapped by the caller)."""
+    """One item's solve (vmapped by the caller): a phase of ``_engine.drive``."""
     problem = _item_problem(batch, arrays)
     if separable and not plain:
         theta, result, steps, valid = separable_solve(problem, u0, solver, max_steps)
@@ -127,11 +130,8 @@ def _one(
         theta, result, steps = plain_solve(problem, u0, solver, max_steps)
         valid = jnp.array(True)
     finite = jnp.all(jnp.isfinite(theta))
-    theta = jnp.where(finite, theta, _natural(problem.params, u0))
-    r = _residuals(theta, problem)
-    r = jnp.where(jnp.isfinite(r), r, 0.0)
-    codes = jnp.stack([result == getattr(optx.RESULTS, n) for n in STATUS_NAMES])
-    return theta, codes, steps, valid & finite, jnp.sum(r * r)
+    theta = jnp.where(finite, theta, _natural(problem.params, u0, problem.log))
+    return theta, status_code(result), steps, valid & finite
 
 
 def _solve_items_impl(batch, arrays, u0, solver_arrays, solver_static, max_steps, separable, plain):
@@ -152,33 +152,30 @@ def _solve_items(batch, arrays, u0, *, solver, max_steps, separable, plain):
     return _solve_jit(batch, arrays, u0, solver_arrays, solver_static, max_steps, separable, plain)
 
 
-def _scan_items_impl(batch, arrays, theta):
-    """Per item: ``theta`` with the best shininess of a coarse scan (colors in closed
-    form), the restart for a separable solve that failed."""
+def _scan_items_impl(batch, arrays, u, theta):
+    """Per item: the shininess scan of ``_engine.drive``'s restart phase."""
 
-    def one(a, th):
-        problem = _item_problem(batch, a)
-        u = _unconstrained(problem.params, th)
-        return _natural(problem.params, shininess_scan(problem, u)[0])
+    def one(a, u_i, th):
+        return shininess_scan(_item_problem(batch, a), u_i, th)
 
-    return jax.vmap(one)(arrays, theta)
+    return jax.vmap(one)(arrays, u, theta)
 
 
 _scan_items = jax.jit(_scan_items_impl)
 
 
 @eqx.filter_jit
-def _gram_items(batch, arrays, theta):
-    """Per item: J^T J (natural parameters) and the number of residuals used."""
-
+def _rss_items(batch, arrays, theta):
     def one(a, th):
-        problem = _item_problem(batch, a)
-        J = jax.jacfwd(_residuals)(th, problem)
-        J = jnp.where(jnp.isfinite(J), J, 0.0)
-        used = jnp.concatenate([(v.sqrt_w > 0).reshape(-1) for v in problem.views])
-        return J.T @ J, jnp.sum(used)
+        return _sum_of_squares(_residuals(th, _item_problem(batch, a)))
 
     return jax.vmap(one)(arrays, theta)
+
+
+@eqx.filter_jit
+def _jacobian_items(batch, arrays, theta):
+    """Per item: residuals and Jacobian at the optimum (natural parameters)."""
+    return jax.vmap(lambda a, th: jacobian(th, _item_problem(batch, a)))(arrays, theta)
 
 
 START_RANGES = {
@@ -217,13 +214,6 @@ def _draw_starts(rng: np.random.Generator, params: Sequence[Param], base: np.nda
     return out
 
 
-def _to_unconstrained(params: Sequence[Param], theta: np.ndarray, dtype: Any) -> np.ndarray:
-    if len(theta) == 0:
-        return np.zeros_like(theta)
-    f = jax.vmap(lambda t: _unconstrained(params, t))
-    return np.asarray(f(jnp.asarray(theta, dtype)), np.float64)
-
-
 def _bucket(n: int, multiple: int) -> int:
     """The padded batch size for n items: a power of two, a multiple of the devices."""
     size = 1 << max(0, math.ceil(math.log2(max(n, 1))))
@@ -237,7 +227,7 @@ def _devices(mesh: jax.sharding.Mesh | None) -> list:
 
 
 def _run_sharded(
-    devices: list, on_device: dict, solve: Any, arrays: tuple, u: np.ndarray, dtype: Any
+    devices: list, on_device: dict, solve: Any, arrays: tuple, per_row: tuple, dtype: Any
 ) -> Any:
     """Split the batch axis into one contiguous shard per device (of all hosts), solve
     each on its device, and gather the results on every host.
@@ -246,7 +236,7 @@ def _run_sharded(
     the devices work at the same time, each on its own shard, with no collective inside
     a solve (a vmapped solve's loop ends when its own shard is done). Across hosts the
     results are gathered with ``jax.experimental.multihost_utils``."""
-    n = len(u)
+    n = len(per_row[0])
     per = -(-n // len(devices))
     futures = []
     for k, device in enumerate(devices):
@@ -254,8 +244,8 @@ def _run_sharded(
             continue
         rows = np.arange(k * per, (k + 1) * per) % n  # the last shard wraps around
         args = jax.device_put(jax.tree.map(lambda a, rows=rows: a[rows], arrays), device)
-        u_d = jax.device_put(jnp.asarray(u[rows], dtype), device)
-        futures.append((k, solve(on_device[device], args, u_d)))
+        host = tuple(jax.device_put(jnp.asarray(a[rows], dtype), device) for a in per_row)
+        futures.append((k, solve(on_device[device], args, host)))
     local = {k: jax.tree.map(np.asarray, out) for k, out in futures}
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils  # noqa: PLC0415
@@ -369,7 +359,13 @@ def fit_batch(
         )
         targets.append(t)
         weights.append(sqrt_w)
-    problem = _Problem(views=tuple(templates), params=params, linear=colors)
+    solver = default_solver(dtype) if solver is None else solver
+    problem = _Problem(
+        views=tuple(templates),
+        params=params,
+        linear=colors,
+        log=not isinstance(solver, BoundedLevenbergMarquardt),
+    )
 
     # Starts: each item's own, then K - 1 perturbed ones.
     base = np.repeat(initial(first, params)[None], B, axis=0)
@@ -410,164 +406,156 @@ def fit_batch(
             tuple(tuple(jnp.asarray(v[items], dtype) for v in vals) for vals in fixed_values),
         )
 
-    n_all = len(theta0)
-    theta = np.array(theta0, dtype=np.float64)
-    codes = np.zeros((n_all, len(STATUS_NAMES)), bool)
-    steps = np.zeros(n_all, np.int64)
-    valid = np.ones(n_all, bool)
-    rss = np.full(n_all, np.inf)
-    rounds = 0
+    runner = _Sharded(
+        params=params,
+        log=problem.log,
+        devices=devices,
+        on_device=on_device,
+        arrays_for=arrays_for,
+        solver=solver,
+        dtype=dtype,
+        max_steps=max_steps,
+        round_steps=round_steps,
+        use_separable=use_separable,
+    )
+    u0 = to_solved(params, theta0, problem.log)
+    with _precision(dtype), _CompileClock() as clock:
+        t0 = time.perf_counter()
+        out = drive(runner, u0, use_separable)
+        # Best start per item: the lowest residual, a successful one if any.
+        rss = runner.rss(np.arange(len(theta0)), out["theta"])
+        seconds = time.perf_counter() - t0
+    compile_seconds = clock.seconds
+    ok_status = out["code"] == SUCCESSFUL
+    score = np.where(np.isfinite(rss), rss, np.inf) + np.where(ok_status, 0.0, 1e300)
+    best = np.argmin(score.reshape(starts, B), axis=0)
+    rows = best * B + np.arange(B)
 
-    def run(todo: np.ndarray, solver: Any, plain: bool) -> None:
-        """Solve items ``todo`` from their current values, in (at most) two rounds: all of
-        them for ``round_steps`` steps, then the ones still going, compacted, for the rest
-        of ``max_steps``. Two step budgets and power-of-two batch sizes keep the number
-        of compiled programs small."""
-        nonlocal rounds
-        active = todo
-        spent = np.zeros(n_all, np.int64)
-        for budget in (min(round_steps, max_steps), max_steps - min(round_steps, max_steps)):
+    # One report per item, as ds.fit makes it (same uncertainty, verdict and JSON).
+    results: list[FitResult] = []
+    floor = rounding_floor(images, quantum, dtype)
+    chunk = 32
+    with _precision(dtype):
+        for lo in range(0, B, chunk):
+            sel = rows[lo : lo + chunk]
+            args = arrays_for(sel)
+            r_c, J_c = jax.tree.map(
+                np.asarray, _jacobian_items(batch, args, jnp.asarray(out["theta"][sel], dtype))
+            )
+            for j, row in enumerate(sel):
+                item_args = jax.tree.map(lambda a, j=j: np.asarray(a[j]), args)
+                results.append(
+                    _report(
+                        _item_problem(batch, item_args),
+                        views,
+                        params,
+                        out["theta"][row],
+                        int(out["code"][row]),
+                        int(out["steps"][row]),
+                        r_c[j],
+                        J_c[j],
+                        bool(out["fell_back"][row]),
+                        use_separable,
+                        noise,
+                        quantum,
+                        floor,
+                        tolerance,
+                        seconds / B,
+                        compile_seconds / B,
+                        scenes=False,
+                    )
+                )
+    items = []
+    for i, res in enumerate(results):
+        item = res.to_json()
+        item["start"] = int(best[i])
+        item["determined"] = not res.undetermined and res.residuals > 0
+        items.append(item)
+    return BatchResult(
+        components=[c for q in params for c in q.components],
+        values=np.asarray([r.values for r in results]),
+        errors=np.asarray([r.errors for r in results]),
+        status=[r.status for r in results],
+        steps=out["steps"][rows],
+        rms=np.array([r.rms for r in results]),
+        start=best,
+        undetermined=[r.undetermined for r in results],
+        items=items,
+        results=results,
+        seconds=seconds,
+        compile_seconds=compile_seconds,
+        devices=ndev,
+        rounds=runner.rounds,
+    )
+
+
+class _Sharded:
+    """The engine's runner for a batch: each phase one vmapped solve per device shard,
+    in rounds (``round_steps``, then the rest of ``max_steps`` for the rows still going,
+    compacted to a power-of-two size)."""
+
+    def __init__(self, **kw: Any) -> None:
+        self.__dict__.update(kw)
+        self.rounds = 0
+
+    def _sharded(self, fn: Any, rows: np.ndarray, *per_row: np.ndarray) -> Any:
+        size = _bucket(len(rows), len(self.devices))
+        pad = np.concatenate([np.arange(len(rows)), np.zeros(size - len(rows), np.int64)])
+        padded_rows = rows[pad]
+        host = tuple(np.asarray(a)[pad] for a in per_row)
+        out = _run_sharded(
+            self.devices, self.on_device, fn, self.arrays_for(padded_rows), host, self.dtype
+        )
+        return jax.tree.map(lambda a: np.asarray(a)[: len(rows)], out)
+
+    def _solve(self, rows: np.ndarray, u: np.ndarray, plain: bool) -> tuple:
+        theta = np.zeros((len(rows), u.shape[1]))
+        code = np.zeros(len(rows), np.int64)
+        steps = np.zeros(len(rows), np.int64)
+        valid = np.ones(len(rows), bool)
+        active = np.arange(len(rows))
+        u = np.array(u, np.float64)
+        first = min(self.round_steps, self.max_steps)
+        for budget in (first, self.max_steps - first):
             if not len(active) or budget <= 0:
                 break
-            rounds += 1
-            size = _bucket(len(active), ndev)
-            rows = np.concatenate([active, np.full(size - len(active), active[0])])
-            u = _to_unconstrained(params, theta[rows], dtype)
+            self.rounds += 1
 
-            def solve(batch_d, args, u_d, budget=int(budget), solver=solver, plain=plain):
+            def solve(batch_d, args, host, budget=int(budget)):
                 return _solve_items(
                     batch_d,
                     args,
-                    u_d,
-                    solver=solver,
+                    jnp.asarray(host[0], self.dtype),
+                    solver=self.solver,
                     max_steps=budget,
-                    separable=use_separable,
+                    separable=self.use_separable,
                     plain=plain,
                 )
 
-            out = _run_sharded(devices, on_device, solve, arrays_for(rows), u, dtype)
-            th, cd, st, ok, rs = (a[: len(active)] for a in out)
-            theta[active], codes[active], rss[active] = th, cd, rs
+            th, cd, st, ok = self._sharded(solve, rows[active], u[active])
+            theta[active], code[active], valid[active] = th, cd, ok
             steps[active] += st
-            spent[active] += st
-            if not plain:
-                valid[active] = ok
-            going = cd[:, STATUS_NAMES.index("nonlinear_max_steps_reached")]
-            active = active[going & (spent[active] < max_steps)]
+            going = cd == MAX_STEPS
+            active = active[going]
+            u[active] = to_solved(self.params, theta[active], self.log)
+        return theta, code, steps, valid
 
-    def restart(todo: np.ndarray, solver: Any) -> None:
-        """Solve items ``todo`` again from their start with the shininess of a coarse scan
-        (a shininess start far below the truth can lead the separable solve astray, as in
-        :func:`diffshade.fit`); keep the new solve where it succeeds."""
-        if not len(todo):
-            return
-        size = _bucket(len(todo), ndev)
-        rows = np.concatenate([todo, np.full(size - len(todo), todo[0])])
-        scanned = _run_sharded(
-            devices,
-            on_device,
-            lambda batch_d, args, th: _scan_items(batch_d, args, th),
-            arrays_for(rows),
-            theta0[rows],
-            dtype,
-        )[: len(todo)]
-        before = [a[todo].copy() for a in (theta, codes, valid, rss)]
-        theta[todo] = scanned
-        run(todo, solver, plain=False)  # its steps add to the items' counts either way
-        keep = ~(codes[todo, 0] & valid[todo])  # the restart did not succeed: as before
-        for a, old in zip((theta, codes, valid, rss), before, strict=True):
-            a[todo[keep]] = old[keep]
+    def separable(self, rows: np.ndarray, u: np.ndarray) -> tuple:
+        return self._solve(rows, u, plain=False)
 
-    with _precision(dtype), _CompileClock() as clock:
-        t0 = time.perf_counter()
-        everyone = np.arange(n_all)
-        if solver is None:
-            # Gauss-Newton first (under vmap it is cheaper per step than LM's trust
-            # region, whose branches all run); Levenberg-Marquardt for the items where
-            # it did not succeed.
-            run(everyone, make_solver("gn"), plain=not use_separable)
-            again = np.flatnonzero(~codes[:, 0] | ~np.all(np.isfinite(theta), axis=1))
-            theta[again] = theta0[again]
-            chosen = default_solver(dtype)
-            run(again, chosen, plain=not use_separable)
-        else:
-            run(everyone, solver, plain=not use_separable)
-            chosen = solver
-        if use_separable and "material.shininess" in [q.name for q in params]:
-            restart(np.flatnonzero(~codes[:, 0] | ~valid), chosen)
-        if use_separable:
-            # Finish the items whose closed form did not hold with the plain solve.
-            run(np.flatnonzero(~valid), chosen, plain=True)
-        seconds = time.perf_counter() - t0
-    compile_seconds = clock.seconds
+    def plain(self, rows: np.ndarray, u: np.ndarray) -> tuple:
+        return self._solve(rows, u, plain=True)[:3]
 
-    # Best start per item.
-    ok_status = codes[:, 0]
-    score = np.where(np.isfinite(rss), rss, np.inf) + np.where(ok_status, 0.0, 1e300)
-    score = score.reshape(starts, B)
-    best = np.argmin(score, axis=0)
-    rows = best * B + np.arange(B)
-    theta_b = theta[rows]
-    gram, n_used = jax.tree.map(
-        np.asarray, _gram_items(batch, arrays_for(rows), jnp.asarray(theta_b, dtype))
-    )
-    comps = [c for q in params for c in q.components]
-    p = len(comps)
-    items, values, errors, status, undetermined = [], [], [], [], []
-    # Singular values of every item's scaled Jacobian, from its J^T J, all at once.
-    scales = np.maximum(np.abs(theta_b), 1e-3)
-    lams, vecs = np.linalg.eigh(gram * scales[:, :, None] * scales[:, None, :])
-    eps = float(np.finfo(np.dtype(dtype)).eps)
-    for i in range(B):
-        r = rows[i]
-        name = STATUS_NAMES[int(np.argmax(codes[r]))] if codes[r].any() else "unknown"
-        n = int(n_used[i])
-        rms_i = math.sqrt(rss[r] / n) if n and np.isfinite(rss[r]) else float("nan")
-        sigma = (
-            float(noise) if noise is not None else (math.sqrt(rss[r] / max(n - p, 1)) if n else 0.0)
-        )
-        scale = scales[i]
-        s = np.sqrt(np.maximum(lams[i][::-1], 0.0))
-        Vt = vecs[i][:, ::-1].T
-        unc = uncertainty(
-            params,
-            s,
-            Vt,
-            scale,
-            sigma,
-            max(sigma, quantum),
-            tolerance,
-            eps,
-        )
-        values.append(theta_b[i])
-        errors.append(unc["errors"])
-        status.append(name)
-        undetermined.append(unc["undetermined"])
-        items.append(
-            {
-                "params": by_name(params, theta_b[i]),
-                "stderr": by_name(params, unc["errors"]),
-                "status": name,
-                "converged": name == "successful",
-                "steps": int(steps[r]),
-                "rms": rms_i,
-                "undetermined": unc["undetermined"],
-                "determined": not unc["undetermined"] and n > 0,
-                "start": int(best[i]),
-            }
-        )
-    return BatchResult(
-        components=comps,
-        values=np.asarray(values),
-        errors=np.asarray(errors),
-        status=status,
-        steps=steps[rows],
-        rms=np.array([it["rms"] for it in items]),
-        start=best,
-        undetermined=undetermined,
-        items=items,
-        seconds=max(seconds - compile_seconds, 0.0),
-        compile_seconds=compile_seconds,
-        devices=ndev,
-        rounds=rounds,
-    )
+    def scan(self, rows: np.ndarray, u: np.ndarray, theta: np.ndarray) -> tuple:
+        def fn(batch_d, args, host):
+            return _scan_items(
+                batch_d, args, jnp.asarray(host[0], self.dtype), jnp.asarray(host[1], self.dtype)
+            )
+
+        return self._sharded(fn, rows, u, theta)
+
+    def rss(self, rows: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        def fn(batch_d, args, host):
+            return _rss_items(batch_d, args, jnp.asarray(host[0], self.dtype))
+
+        return self._sharded(fn, rows, theta)

@@ -509,11 +509,13 @@ _solve_separable = eqx.filter_jit(separable_solve)
 _solve_plain = eqx.filter_jit(plain_solve)
 
 
-@eqx.filter_jit
-def _jacobian(theta: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:
+def jacobian(theta: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:
     """Residuals and their Jacobian in natural parameters, at the optimum."""
     J, r = jax.jacfwd(lambda t: (_residuals(t, problem),) * 2, has_aux=True)(theta)
     return r, J
+
+
+_jacobian = eqx.filter_jit(jacobian)
 
 
 def _precision(dtype: Any) -> Any:
@@ -1070,7 +1072,11 @@ def _report(
     tolerance: float,
     seconds: float,
     compile_seconds: float,
+    scenes: bool = True,
 ) -> FitResult:
+    """The result of one item's fit. ``r`` and ``J``: residuals and Jacobian (natural
+    parameters) at ``theta``; ``scenes``: also build the fitted scenes (a batch item
+    goes without: its ``scene`` is the first view's template, ``scenes`` empty)."""
     theta = np.asarray(theta, dtype=np.float64)
     used = np.concatenate([np.asarray(v.sqrt_w).reshape(-1) > 0 for v in problem.views])
     images = _residual_images(problem, r)
@@ -1136,15 +1142,16 @@ def _report(
             "the closed-form colors did not hold here (the clamp is active on pixels used), "
             "so the plain solve over all parameters finished"
         )
-    fitted = []
-    for v in views:
-        fitted.append(inject(cast(v.scene, jnp.asarray(theta).dtype), params, jnp.asarray(theta)))
+    fitted = [
+        inject(cast(v.scene, jnp.asarray(theta).dtype), params, jnp.asarray(theta))
+        for v in (views if scenes else [])
+    ]
     values, errors = by_name(params, theta), by_name(params, err)
     method = "separable" if separable and not fell_back else "plain"
     if separable and fell_back:
         method = "separable, then plain"
     return FitResult(
-        scene=fitted[0],
+        scene=fitted[0] if fitted else views[0].scene,
         scenes=fitted,
         params=values,
         stderr=errors,

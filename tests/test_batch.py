@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import optimistix as optx
 import pytest
 
 import diffshade as ds
@@ -131,10 +132,15 @@ def _bad_start_problem():
 
 
 def test_multi_start_rescues_a_bad_start():
-    """From shininess 0.01 a single plain start ends far off; 6 starts find the truth."""
+    """From shininess 0.01 a single plain start of optimistix's Levenberg-Marquardt (in
+    log space) ends far off; 6 starts find the truth. (The default bounded solver gets
+    there from the one start.)"""
     bad, img, want = _bad_start_problem()
-    one = ds.fit_batch([(bad, img)], FREE, separable=False)
-    many = ds.fit_batch([(bad, img)], FREE, starts=6, seed=1, separable=False)
+    lm = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12)
+    one = ds.fit_batch([(bad, img)], FREE, lm, separable=False)
+    many = ds.fit_batch([(bad, img)], FREE, lm, starts=6, seed=1, separable=False)
+    default = ds.fit_batch([(bad, img)], FREE, separable=False)
+    np.testing.assert_allclose(default.values[0], want, rtol=1e-6)
     assert np.max(np.abs(one.values[0] / want - 1)) > 1e-3
     assert one.status[0] != "successful"
     np.testing.assert_allclose(many.values[0], want, rtol=1e-6)
