@@ -40,6 +40,7 @@ from ._fit import (
     _Problem,
     _report,
     _residuals,
+    _rtol,
     _sum_of_squares,
     _View,
     closed_form_colors,
@@ -433,7 +434,7 @@ def fit_batch(
 
     # One report per item, as ds.fit makes it (same uncertainty, verdict and JSON).
     results: list[FitResult] = []
-    floor = rounding_floor(images, quantum, dtype)
+    floor = rounding_floor(images, quantum, dtype, _rtol(solver))
     chunk = 32
     with _precision(dtype):
         for lo in range(0, B, chunk):

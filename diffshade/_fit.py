@@ -869,7 +869,7 @@ def fit(
         use_separable,
         noise,
         quantum,
-        rounding_floor([v.image for v in views], quantum, dtype),
+        rounding_floor([v.image for v in views], quantum, dtype, _rtol(solver)),
         tolerance,
         seconds,
         compile_seconds,
@@ -1031,10 +1031,11 @@ def _residual_images(problem: _Problem, r: np.ndarray) -> list[np.ndarray]:
 RENDER_ROUNDING = 256
 
 
-def rounding_floor(images: Sequence[Any], quantum: float, dtype: Any) -> float:
+def rounding_floor(images: Sequence[Any], quantum: float, dtype: Any, rtol: float = 0.0) -> float:
     """The residuals' floor: the targets' quantization, or the rounding of a render in
     the targets' and the solve's precision (:data:`RENDER_ROUNDING` units in the last
-    place, uniform), whichever is larger. Residuals below it are rounding."""
+    place, uniform), or what the solver's relative tolerance ``rtol`` leaves of the
+    image, whichever is largest. Residuals below it say nothing about the model."""
     eps = float(np.finfo(dtype).eps)
     top = 1.0
     for image in images:
@@ -1043,7 +1044,12 @@ def rounding_floor(images: Sequence[Any], quantum: float, dtype: Any) -> float:
             eps = max(eps, float(np.finfo(a.dtype).eps))
             finite = np.abs(a[np.isfinite(a)])
             top = max(top, float(finite.max()) if finite.size else 1.0)
-    return max(quantum, RENDER_ROUNDING * eps * top / math.sqrt(12))
+    return max(quantum, RENDER_ROUNDING * eps * top / math.sqrt(12), rtol * top)
+
+
+def _rtol(solver: Any) -> float:
+    rtol = getattr(solver, "rtol", 0.0)
+    return float(rtol) if isinstance(rtol, int | float) else 0.0
 
 
 def at_bound(params: Sequence[Param], theta: np.ndarray) -> tuple[np.ndarray, list[str]]:

@@ -69,6 +69,11 @@ raises chi-squared by far more than either penalty. Measured on ``data_synth``'s
 BIC picks the generating model in 240 of 240, AIC in 234 (its 6 errors add specular
 to ambient+diffuse).
 
+**The verdict.** A candidate whose fit is a misfit (the model does not explain the
+images: see :class:`diffshade.FitResult`) is never chosen over one that is not; when
+every candidate misfits, the criterion decides among them, and ``Selection.explained``
+is False with a sentence in the report.
+
 **Ties and failures.** The lowest score wins; scores within 1e-9 (relative) of each
 other tie, and a tie goes to the candidate with fewer fitted numbers, then to the
 earlier one in ``candidates``. A candidate whose fit raises, whose residuals or values
@@ -181,7 +186,9 @@ class Selection:
 
     Also: ``candidates`` (name -> :class:`Candidate`, with the inferred ``off`` terms),
     ``k`` (name -> fitted numbers), ``rss`` (name -> residual sum of squares), ``n``
-    (residuals per fit), ``skipped`` (name -> reason), ``report`` (sentences).
+    (residuals per fit), ``skipped`` (name -> reason), ``report`` (sentences),
+    ``explained`` (whether some candidate's fit is not a misfit: a misfitting candidate
+    is never chosen over one that is not; when all misfit, the criterion decides).
     """
 
     name: str
@@ -195,6 +202,7 @@ class Selection:
     n: int = 0
     skipped: dict[str, str] = dataclasses.field(default_factory=dict)
     report: list[str] = dataclasses.field(default_factory=list)
+    explained: bool = True
 
     def summary(self) -> str:
         """A table of the candidates (score, k, RSS, status), then the report."""
@@ -555,8 +563,11 @@ def select_model(
         r = max(rss[name], f.residuals * floor**2, np.finfo(float).tiny)
         scores[name] = score(r, f.residuals, ks[name], noise, criterion)
     order = list(resolved)
-    best = min(scores.values())
-    tied = [n for n in scores if scores[n] - best <= TIE * max(1.0, abs(best))]
+    # The verdict first: a candidate that misfits is never chosen over one that does not.
+    explaining = [n for n, f in fits.items() if not f.misfit]
+    pool = explaining or list(scores)
+    best = min(scores[n] for n in pool)
+    tied = [n for n in pool if scores[n] - best <= TIE * max(1.0, abs(best))]
     chosen = min(tied, key=lambda n: (ks[n], order.index(n)))
     ranked = sorted(scores, key=lambda n: scores[n])
     runner = next((n for n in ranked if n != chosen), None)
@@ -568,6 +579,16 @@ def select_model(
         )
     else:
         report.insert(0, f"chose {chosen}, the only candidate scored")
+    if not explaining:
+        report.insert(
+            1,
+            "no candidate explains these images (every fit is a misfit): the criterion chose "
+            "among them",
+        )
+    else:
+        for name in scores:
+            if name not in explaining:
+                report.append(f"{name}: a misfit (the model does not explain these images)")
     for name, reason in skipped.items():
         report.append(f"skipped {name}: {reason}")
     if fits[chosen].undetermined:

@@ -206,3 +206,34 @@ def _fields(s: ds.Scene) -> dict:
         material=s.material,
         clamp=s.clamp,
     )
+
+
+def test_fit_and_fit_batch_agree_item_by_item():
+    """One engine: ds.fit and ds.fit_batch on the same items (a full model, a Lambert
+    target whose specular ends on its bound, a mirror-vector target that misfits, an
+    all-NaN target with no information) give the same values (1e-8 relative), statuses,
+    undetermined groups, parameters on bounds, verdicts and JSON fields."""
+    full = np.asarray(ds.render(scene(diffuse=GRAY(0.5), specular=GRAY(0.5), shininess=25.0)))
+    lambert = np.asarray(ds.render(scene(diffuse=GRAY(0.5), specular=GRAY(0.0))))
+    mirror = np.asarray(
+        ds.render(
+            ds.Scene(
+                **_fields(scene(diffuse=GRAY(0.5), specular=GRAY(0.5), shininess=25.0)),
+                specular_model="phong",
+            )
+        )
+    )
+    empty = np.full_like(full, np.nan)
+    images = np.stack([full, lambert, mirror, empty])
+    batch = ds.fit_batch([(scene(**START), images)], FREE)
+    for i, image in enumerate(images):
+        one = ds.fit((scene(**START), image), FREE)
+        item = batch[i]
+        assert item["status"] == one.status, i
+        np.testing.assert_allclose(batch.values[i], one.values, rtol=1e-8, atol=1e-12)
+        assert item["undetermined"] == one.undetermined, i
+        assert item["at_bound"] == one.at_bound, i
+        assert item["misfit"] == one.misfit, i
+        assert set(item) >= set(one.to_json()), i
+    assert [batch[i]["misfit"] for i in range(4)] == [False, False, True, None]
+    assert batch[3]["status"] == "no_information"
