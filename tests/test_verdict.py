@@ -117,10 +117,18 @@ def test_absent_attenuation_ends_on_its_bound():
         )
 
     views = [(at(z, 0.2, 0.1), np.asarray(ds.render(at(z, 0.0, 0.0)))) for z in (2.0, 4.0, 8.0)]
-    r = ds.fit(views, "lights[0].linear_attenuation,lights[0].quadratic_attenuation")
+    free = "lights[0].linear_attenuation,lights[0].quadratic_attenuation"
+    r = ds.fit(views, free)
     assert r.status == "successful" and r.steps <= 40
     assert r.params["lights[0].linear_attenuation"] <= 1e-8
     assert r.params["lights[0].quadratic_attenuation"] <= 1e-8
+    # Targets brighter than k_c = 1 allows: the unconstrained optimum is negative, so the
+    # bound is active: both end exactly on 0, reported as such (and the fit a misfit).
+    bright = [(at(z, 0.2, 0.1), 1.1 * np.asarray(ds.render(at(z, 0.0, 0.0)))) for z in (2.0, 4.0)]
+    r = ds.fit(bright, free)
+    assert r.params["lights[0].linear_attenuation"] == 0.0
+    assert r.params["lights[0].quadratic_attenuation"] == 0.0
+    assert set(r.at_bound) == {"lights[0].linear_attenuation", "lights[0].quadratic_attenuation"}
 
 
 # ------------------------------------------------------------------------- misfit
