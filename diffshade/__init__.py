@@ -57,6 +57,7 @@ from ._select import NESTED as NESTED
 from ._select import Candidate as Candidate
 from ._select import Selection as Selection
 from ._select import select_model as select_model
+from ._solver import BoundedLevenbergMarquardt as BoundedLevenbergMarquardt
 from ._xla import set_cpu_flags as set_cpu_flags
 
 try:

@@ -9,10 +9,9 @@ Items that end early under ``vmap`` would wait for the slowest one, since a vmap
 ``while_loop`` runs until every item is done. Here the solve runs in rounds of at most
 ``round_steps`` steps; after each round the finished items leave the batch, and the
 rest (compacted, padded to a power of two so that few shapes are compiled) restart from
-where they stopped. A separable solve that did not succeed restarts once from its
-start with the best shininess of a coarse scan (as in :func:`diffshade.fit`); items
-whose closed-form colors still do not hold (see ``_fit``) are finished together by the
-plain solve, again only those. One failing item never
+where they stopped. The phases (separable solve, shininess-scan restart, plain finish)
+are ``_engine.drive``'s, as in :func:`diffshade.fit`, each run on the items that need
+it; each item is reported by the code that reports a single fit. One failing item never
 affects the others: each has its own status, and no NaN crosses items.
 """
 
@@ -299,9 +298,8 @@ def fit_batch(
 
     - ``round_steps``: the step budget of the first round; the items still going after
       it continue, compacted, in a second round (see the module docstring). Most fits
-      of a well-posed item take 5-8 Gauss-Newton steps: with 8, few items hold the
-      first round longer than needed and few are left for the second
-      (``experiments/bench_batch.py``: 8 is about 15% faster than 16).
+      of a well-posed item take 5-8 steps: with 8, few items hold the first round longer
+      than needed and few are left for the second.
     """
     views = [
         v if isinstance(v, View) else View(*v)

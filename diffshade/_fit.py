@@ -11,16 +11,19 @@ How a fit runs:
    per channel, optionally weighted. While the clamp is on, a pixel whose target sits
    at the clamp (1.0 in float, 255 in 8-bit) carries no information about how far past
    1 the model is, so that channel of that pixel is left out by default.
-2. Parameters are solved in an unconstrained space matching their range (see
-   ``_params``); the Jacobian is exact, in forward mode.
+2. Bounded parameters (colors, attenuation, shininess, spot exponent: >= 0) are solved
+   as they are by the default :class:`BoundedLevenbergMarquardt`, which can end them
+   exactly on 0; other optimistix solvers solve them as ``log`` (see ``_params``). The
+   Jacobian is exact, in forward mode.
 3. Separable least squares (variable projection), the default where it applies: the
    unclamped image is linear in the colors (material and light colors, one channel
    each), so for given nonlinear parameters (shininess, attenuation, spot exponent,
-   light position) the colors are solved in closed form, one small least-squares
-   problem per channel, and the solver only sees the nonlinear parameters. It does not
-   apply when a material color and a light color of the same term are both free (only
-   their product appears). If the clamp is active on the pixels used, or a color comes
-   out negative, the plain solve over all parameters finishes from there.
+   light position) the colors are solved in closed form, one small nonnegative
+   least-squares problem per channel, and the solver only sees the nonlinear
+   parameters. It does not apply when a material color and a light color of the same
+   term are both free (only their product appears). The phases around it (a
+   shininess-scan restart, the plain finish where the clamp is active on the pixels
+   used) are ``_engine.drive``'s, shared with ``fit_batch``.
 4. Standard errors come from the Jacobian at the optimum and the noise level (the
    residual RMS, or the ``noise`` given). Identifiability comes from the singular
    values of the Jacobian with columns scaled to the parameters' sizes: a direction is
@@ -29,8 +32,12 @@ How a fit runs:
    least the target's quantization (1/255 steps for 8-bit images, float precision
    otherwise), so a noise-free fit still reports parameters that only trade off.
 
+5. The verdict (``_verdict``): whether the model explains the images (``misfit``), and
+   which parameters ended on their bounds (``at_bound``).
+
 Solver failures never escape as NaN values or exceptions: solves run with
-``throw=False`` and the optimistix status is reported.
+``throw=False`` and the status is reported (``_status.RESULTS``: optimistix's, and
+``no_information``).
 """
 
 from __future__ import annotations
