@@ -56,9 +56,10 @@ the fit's (weighted) residual sum of squares:
 - unknown noise (``noise=None``): the Gaussian likelihood with sigma profiled out,
   ``BIC = n ln(RSS / n) + k ln n`` (``AIC``: ``+ 2 k``).
 
-RSS is floored at ``n q^2``, with q the targets' quantization noise (1/255/sqrt(12) for
-8-bit images, float precision otherwise), so noise-free images do not rank exact fits
-by rounding error. BIC is the default: its penalty grows with ``n``, so a candidate with
+RSS is floored at ``n q^2``, with q the residuals' floor of the fits' verdict (the
+targets' quantization, 1/255/sqrt(12) for 8-bit images; the rounding of a render in
+the targets' precision; the solver's tolerance), so noise-free images do not rank
+exact fits by rounding error. BIC is the default: its penalty grows with ``n``, so a candidate with
 ``m`` needless numbers wins only if fitting the noise lowers chi-squared by more than
 ``m ln n`` (ln n is about 7 for a 32x32 RGB sphere, 8.4 at 64x64): for one needless
 number P(chi2_1 > 7) is under 1%, for two P(chi2_2 > 14) about 0.1% (less where the
@@ -96,7 +97,16 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._fit import FitResult, View, _as_views, _quantum, fit
+from ._fit import (
+    FitResult,
+    View,
+    _as_views,
+    _quantum,
+    _rtol,
+    default_solver,
+    fit,
+    rounding_floor,
+)
 from ._params import get_leaf, resolve
 from ._scene import Light, Scene
 
@@ -404,15 +414,19 @@ def criterion_text(noise: float | None, criterion: str) -> str:
     return f"{criterion.upper()} = RSS / sigma^2 + {penalty} (sigma = {noise:g})"
 
 
-def _floor(views: list[View]) -> float:
-    """The largest quantization noise of the views' targets."""
+def _floor(views: list[View], fit_kwargs: dict) -> float:
+    """The residuals' floor, as the fits' verdict takes it: the largest quantization of
+    the views' targets, the rounding of a render in their precision, the solver's
+    tolerance (see ``diffshade._fit.rounding_floor``)."""
     out = 0.0
     for v in views:
         image = np.asarray(v.image)
         is_8bit = image.dtype == np.uint8
         values = image.astype(np.float64) / (255.0 if is_8bit else 1.0)
         out = max(out, _quantum(values, is_8bit, v.image))
-    return out
+    dtype = fit_kwargs.get("dtype") or jnp.result_type(float)
+    solver = fit_kwargs.get("solver") or default_solver(dtype)
+    return rounding_floor([v.image for v in views], out, dtype, _rtol(solver))
 
 
 # --------------------------------------------------------------------------- select
@@ -528,7 +542,7 @@ def select_model(
     starts = DEFAULT_EXTRA_STARTS if starts is None else starts
     resolved = resolve_candidates(candidates, views[0].scene)
     _check_starts(starts, views[0].scene)
-    floor = _floor(views)
+    floor = _floor(views, fit_kwargs)
     fits: dict[str, FitResult] = {}
     skipped: dict[str, str] = {}
     report: list[str] = []

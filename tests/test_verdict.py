@@ -245,3 +245,19 @@ def test_fit_and_fit_batch_agree_item_by_item():
         assert set(item) >= set(one.to_json()), i
     assert [batch[i]["misfit"] for i in range(4)] == [False, False, True, None]
     assert batch[3]["status"] == "no_information"
+
+
+def test_select_model_on_a_lambert_image_chooses_no_specular():
+    """A term the image lacks: the larger candidates end on its bound, the rounding
+    floor ties them, and the smaller model wins; a misfitting candidate (diffuse only,
+    no ambient, on an image with ambient) is never chosen over one that explains."""
+    v = ds.Viewport(64, 64)
+    s = scene(v, ambient=GRAY(0.2), diffuse=GRAY(0.5), specular=GRAY(0.0), shininess=20.0)
+    s = ds.Scene(**{**_fields(s), "light_model": ds.LightModel()})
+    image = np.asarray(ds.render(s))
+    sel = ds.select_model((s, image))
+    assert sel.name == "ambient+diffuse", sel.summary()
+    assert sel.explained
+    cands = {"diffuse": ["material.diffuse"], "both": ["material.ambient", "material.diffuse"]}
+    sel = ds.select_model((s, image), cands)
+    assert sel.fits["diffuse"].misfit is True and sel.name == "both"
