@@ -13,7 +13,7 @@ from __future__ import annotations
 from typing import Any
 
 import diffshade as ds
-from diffshade._params import _NAME, COLORS, LIGHT_KEYS, MATERIAL_KEYS
+from diffshade._params import COLORS, LIGHT_KEYS, MATERIAL_KEYS, parse
 
 VECTOR_KEYS = (*COLORS, "position")
 
@@ -45,13 +45,13 @@ def shared_truth(truths: list[dict[str, Any]]) -> dict[str, Any]:
 
 def _slot(d: dict, name: str) -> tuple[dict, str]:
     """The JSON object that holds parameter ``name`` and its key there."""
-    m = _NAME.match(name)
-    if m is None:
+    parsed = parse(name)
+    if parsed is None:
         raise ValueError(
             f"truth: {name!r} is not a parameter name (material.KEY, lights[i].KEY or "
             "light_model.ambient)"
         )
-    head, index, key = m.group(1), m.group(2), m.group(3)
+    head, index, key = parsed
     if head == "material":
         allowed, owner = MATERIAL_KEYS, d["material"]
     elif head == "light_model":

@@ -44,6 +44,50 @@ COLORS = ("ambient", "diffuse", "specular", "emission")
 _NAME = re.compile(r"^(material|light_model|lights\[(\d+)\])\.([a-z_]+)$")
 
 
+START_VALUES: dict[str, float] = {
+    "ambient": 0.2,
+    "diffuse": 0.5,
+    "specular": 0.5,
+    "emission": 0.05,
+    "shininess": 20.0,
+    "constant_attenuation": 1.0,
+    "linear_attenuation": 0.1,
+    "quadratic_attenuation": 0.05,
+    "spot_exponent": 2.0,
+}
+"""The one table of neutral start values, by key (every light alike; a color's is
+gray): where a fit needs a start that the scene does not give (``select_model`` where
+the views hold a term's off value, ``fit-batch --start neutral``)."""
+
+
+class Name(NamedTuple):
+    """A parsed parameter name: ``owner`` (``material``, ``light_model`` or
+    ``lights``), the light ``index`` (None otherwise) and the ``key``."""
+
+    owner: str
+    index: int | None
+    key: str
+
+
+def parse(name: str) -> Name | None:
+    """``lights[0].diffuse`` -> ``Name("lights", 0, "diffuse")``; None if it is not of
+    the grammar ``material.KEY``, ``lights[i].KEY`` or ``light_model.KEY`` (whether the
+    key exists is :func:`allowed_names`'s business)."""
+    m = _NAME.match(name) if isinstance(name, str) else None
+    if m is None:
+        return None
+    head, index, key = m.group(1), m.group(2), m.group(3)
+    if head.startswith("lights["):
+        return Name("lights", int(index), key)
+    return Name(head, None, key)
+
+
+def start_value(name: str) -> float | None:
+    """The neutral start of a parameter (:data:`START_VALUES`), None for positions."""
+    parsed = parse(name)
+    return None if parsed is None else START_VALUES.get(parsed.key)
+
+
 class Param(NamedTuple):
     """One free parameter: its name, how many numbers it has, and how it is solved."""
 
@@ -66,17 +110,16 @@ def allowed_names(scene: Scene) -> list[str]:
 
 
 def _owner(scene: Scene, name: str) -> tuple[Callable[[Scene], Any], str]:
-    m = _NAME.match(name)
-    if m is None or name not in allowed_names(scene):
+    parsed = parse(name)
+    if parsed is None or name not in allowed_names(scene):
         allowed = ", ".join(allowed_names(scene))
         raise ValueError(f"free parameter {name!r} is not one of: {allowed}")
-    head, index, key = m.group(1), m.group(2), m.group(3)
-    if head == "material":
-        return (lambda s: s.material), key
-    if head == "light_model":
-        return (lambda s: s.light_model), key
-    i = int(index)
-    return (lambda s: s.lights[i]), key
+    if parsed.owner == "material":
+        return (lambda s: s.material), parsed.key
+    if parsed.owner == "light_model":
+        return (lambda s: s.light_model), parsed.key
+    i = parsed.index
+    return (lambda s: s.lights[i]), parsed.key
 
 
 def param(scene: Scene, name: str) -> Param:
@@ -114,6 +157,13 @@ def put(scene: Scene, p: Param, value: jax.Array) -> Scene:
     else:
         new = jnp.reshape(value, leaf.shape).astype(leaf.dtype)
     return eqx.tree_at(lambda s: getattr(owner(s), key), scene, new)
+
+
+def put_number(scene: Scene, name: str, value: float) -> Scene:
+    """``scene`` with parameter ``name`` set to one number (every channel of a color,
+    alpha kept)."""
+    p = param(scene, name)
+    return put(scene, p, jnp.full((p.size,), value, scene.dtype))
 
 
 def names_from_where(scene: Scene, where: Callable[[Scene], Any]) -> list[str]:

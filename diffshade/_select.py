@@ -107,7 +107,7 @@ from ._fit import (
     fit,
     rounding_floor,
 )
-from ._params import get_leaf, resolve
+from ._params import START_VALUES, get_leaf, parse, put_number, resolve, start_value
 from ._scene import Light, Scene
 
 CRITERIA = ("bic", "aic")
@@ -119,7 +119,6 @@ MATERIAL_TERMS = {
     "material.specular": "specular",
     "material.shininess": "specular",
 }
-_LIGHT = re.compile(r"^lights\[(\d+)\]\.([a-z_]+)$")
 _LIGHT_TERMS = {
     "constant_attenuation": "attenuation",
     "linear_attenuation": "attenuation",
@@ -137,19 +136,8 @@ TERMS = (
 )
 """The terms a candidate can leave out (``i`` a light index)."""
 
-DEFAULT_STARTS: dict[str, float] = {
-    "material.ambient": 0.2,
-    "material.diffuse": 0.5,
-    "material.specular": 0.5,
-    "material.emission": 0.1,
-    "material.shininess": 20.0,
-    "constant_attenuation": 1.0,
-    "linear_attenuation": 0.1,
-    "quadratic_attenuation": 0.05,
-    "spot_exponent": 2.0,
-}
-"""Starting values where the views hold a term's off value (light parameters by key,
-for every light)."""
+DEFAULT_STARTS = START_VALUES
+"""Starting values where the views hold a term's off value: ``_params``'s one table."""
 
 DEFAULT_EXTRA_STARTS: dict[str, tuple[float, ...]] = {"material.shininess": (2.0,)}
 
@@ -241,9 +229,9 @@ def term_of(name: str) -> str | None:
     global ambient)."""
     if name in MATERIAL_TERMS:
         return MATERIAL_TERMS[name]
-    m = _LIGHT.match(name)
-    if m and m.group(2) in _LIGHT_TERMS:
-        return f"lights[{m.group(1)}].{_LIGHT_TERMS[m.group(2)]}"
+    parsed = parse(name)
+    if parsed is not None and parsed.owner == "lights" and parsed.key in _LIGHT_TERMS:
+        return f"lights[{parsed.index}].{_LIGHT_TERMS[parsed.key]}"
     return None
 
 
@@ -344,37 +332,16 @@ def switch_off(scene: Scene, terms: Sequence[str]) -> Scene:
     return scene
 
 
-def _default_start(name: str) -> float | None:
-    if name in DEFAULT_STARTS:
-        return DEFAULT_STARTS[name]
-    m = _LIGHT.match(name)
-    return DEFAULT_STARTS.get(m.group(2)) if m else None
-
-
-def _with_value(scene: Scene, name: str, value: float) -> Scene:
-    leaf = get_leaf(scene, name)
-    if leaf.ndim == 1 and leaf.shape[0] == 4:  # an RGBA color: alpha kept
-        new = leaf.at[:3].set(value)
-    else:
-        new = jnp.full_like(leaf, value)
-    m = _LIGHT.match(name)
-    if m:
-        i, key = int(m.group(1)), m.group(2)
-        return eqx.tree_at(lambda s: getattr(s.lights[i], key), scene, new)
-    head, key = name.split(".")
-    return eqx.tree_at(lambda s: getattr(getattr(s, head), key), scene, new)
-
-
 def with_starts(scene: Scene, free: Sequence[str], start: str = "scene") -> Scene:
     """``scene`` with the start values of ``free`` as :func:`select_model` uses them."""
     for name in free:
-        default = _default_start(name)
+        default = start_value(name)
         if default is None:
             continue
         leaf = np.asarray(get_leaf(scene, name), dtype=float)
         values = leaf[:3] if leaf.ndim == 1 and leaf.shape[0] == 4 else leaf
         if start == "defaults" or not np.any(values != 0):
-            scene = _with_value(scene, name, default)
+            scene = put_number(scene, name, default)
     return scene
 
 
@@ -450,7 +417,7 @@ def _fit_candidate(
             continue
         for value in values:
             tries.append(
-                [View(_with_value(v.scene, name, value), v.image, v.weight) for v in prepared]
+                [View(put_number(v.scene, name, value), v.image, v.weight) for v in prepared]
             )
     results = [fit(tries[0], list(c.free), noise=noise, **fit_kwargs)]
     for t in tries[1:]:

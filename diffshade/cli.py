@@ -166,19 +166,6 @@ def _fit(args: argparse.Namespace) -> None:
         print(result.summary())
 
 
-NEUTRAL_START = {
-    "ambient": 0.2,
-    "diffuse": 0.5,
-    "specular": 0.5,
-    "emission": 0.05,
-    "shininess": 20.0,
-    "constant_attenuation": 1.0,
-    "linear_attenuation": 0.1,
-    "quadratic_attenuation": 0.05,
-    "spot_exponent": 2.0,
-}
-
-
 def _structure_key(scene) -> str:
     """What must be equal for items to share a batch: everything but the fitted values
     (geometry, camera, switches, spot directions, light kinds)."""
@@ -212,7 +199,7 @@ def _fit_batch(args: argparse.Namespace) -> None:
     import data_synth  # noqa: PLC0415
     import diffshade as ds  # noqa: PLC0415
     from diffshade._fit import json_value  # noqa: PLC0415
-    from diffshade._params import allowed_names, get, param  # noqa: PLC0415
+    from diffshade._params import START_VALUES, allowed_names, get, param  # noqa: PLC0415
 
     dataset = data_synth.load(args.dataset)
     done: set[str] = set()
@@ -259,7 +246,7 @@ def _fit_batch(args: argparse.Namespace) -> None:
                         if name in free:
                             if args.start == "neutral" and p.kind != "position":
                                 key = name.rsplit(".", 1)[1]
-                                values = np.full_like(values, NEUTRAL_START[key])
+                                values = np.full_like(values, START_VALUES[key])
                             over[name] = values
                         elif not np.all(values == values[:1]):
                             over[name] = values
