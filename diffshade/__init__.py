@@ -11,8 +11,6 @@ from importlib.metadata import PackageNotFoundError, version
 
 from ._batch import BatchResult as BatchResult
 from ._batch import fit_batch as fit_batch
-from ._fit import FitResult as FitResult
-from ._fit import View as View
 from ._fit import default_solver as default_solver
 from ._fit import fit as fit
 from ._fit import make_solver as make_solver
@@ -35,10 +33,12 @@ from ._mesh import Icosphere as Icosphere
 from ._mesh import Mesh as Mesh
 from ._mesh import MeshData as MeshData
 from ._mesh import UVSphere as UVSphere
+from ._problem import View as View
 from ._render import fragments as fragments
 from ._render import lighting as lighting
 from ._render import render as render
 from ._render import shade as shade
+from ._report import FitResult as FitResult
 from ._safe import Vec3 as Vec3
 from ._scene import Frustum as Frustum
 from ._scene import Light as Light

@@ -28,29 +28,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._engine import MAX_STEPS, SUCCESSFUL, drive, to_solved
-from ._fit import (
-    FitResult,
-    View,
-    _CompileClock,
-    _natural,
+from ._engine import (
+    MAX_STEPS,
+    SUCCESSFUL,
     _precision,
-    _prepare,
-    _Problem,
-    _report,
-    _residuals,
-    _rtol,
-    _sum_of_squares,
-    _View,
-    closed_form_colors,
-    default_solver,
-    jacobian,
+    drive,
     plain_solve,
-    rounding_floor,
     separable_solve,
     shininess_scan,
+    to_solved,
 )
+from ._fit import View, _CompileClock, _prepare, closed_form_colors, default_solver
 from ._params import BOUNDARY_OFFSET, Param, initial, param, put, resolve
+from ._problem import _natural, _Problem, _residuals, _sum_of_squares, _View, jacobian
+from ._report import FitResult, _report, _rtol, rounding_floor
 from ._scene import Scene
 from ._solver import BoundedLevenbergMarquardt
 from ._status import codes as status_code

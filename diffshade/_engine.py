@@ -18,13 +18,31 @@ decide, on the host, which rows go on to the next phase.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
-from typing import Protocol
+from typing import Any, Protocol
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 
-from ._params import BOUNDARY_OFFSET, Param, lower_bound
+from ._params import BOUNDARY_OFFSET, Param, lower_bound, split
+from ._problem import (
+    _lower,
+    _natural,
+    _plain_residuals,
+    _Problem,
+    _residuals,
+    _sum_of_squares,
+    _unconstrained,
+    jacobian,
+)
+from ._separable import _assemble, _separable
+from ._solver import BoundedLevenbergMarquardt
 from ._status import RESULTS, names
+from ._status import codes as status_code
 
 SUCCESSFUL = int(np.asarray(RESULTS.successful._value))
 MAX_STEPS = names().index("nonlinear_max_steps_reached")
@@ -138,3 +156,208 @@ def drive(runner: Runner, u0: np.ndarray, separable: bool) -> dict[str, np.ndarr
             keep = again[better]
             theta[keep], code[keep] = th2[better], c2[better]
     return {"theta": theta, "code": code, "steps": steps, "fell_back": fell_back}
+
+
+# ------------------------------------------------------------------ the solves
+
+
+def _with_stored_jacobian(fn: Any) -> Any:
+    """``fn`` whose forward-mode derivative is computed once per linearization, as a
+    matrix: optimistix linearizes once per step and then applies the Jacobian several
+    times (trust-region checks, materializing the damped system); each application
+    is then a matrix product instead of a replay of the whole shading stage. It pays
+    for few unknowns (the separable solve's nonlinear ones); with many, the product
+    costs more than the replay."""
+
+    @jax.custom_jvp
+    def wrapped(y: jax.Array, args: Any) -> jax.Array:
+        return fn(y, args)
+
+    @wrapped.defjvp
+    def _jvp(primals: tuple, tangents: tuple) -> tuple:
+        y, args = primals
+        dy, _ = tangents
+        r, J = jax.vmap(lambda e: jax.jvp(lambda x: fn(x, args), (y,), (e,)), out_axes=(None, 1))(
+            jnp.eye(y.shape[0], dtype=y.dtype)
+        )
+        return r, J @ dy
+
+    return wrapped
+
+
+def _run_solver(
+    fn: Any,
+    solver: Any,
+    y0: jax.Array,
+    problem: _Problem,
+    max_steps: int,
+    lower: jax.Array,
+    stored: bool = False,
+):
+    """Solve ``fn`` from ``y0``: bounds (``lower``) go to :class:`BoundedLevenbergMarquardt`
+    (others solve bounded parameters as logarithms and get ``-inf`` here)."""
+    if isinstance(solver, BoundedLevenbergMarquardt):
+        sol = optx.least_squares(
+            fn, solver, y0, problem, {"lower": lower}, max_steps=max_steps, throw=False
+        )
+    elif isinstance(solver, optx.AbstractLeastSquaresSolver):
+        fn = _with_stored_jacobian(fn) if stored else fn
+        sol = optx.least_squares(fn, solver, y0, problem, max_steps=max_steps, throw=False)
+    else:
+        fn = _with_stored_jacobian(fn) if stored else fn
+
+        def loss(y: jax.Array, args: _Problem) -> jax.Array:
+            r = fn(y, args)
+            return 0.5 * jnp.sum(r * r)
+
+        sol = optx.minimise(loss, solver, y0, problem, max_steps=max_steps, throw=False)
+    value = jnp.where(jnp.all(jnp.isfinite(sol.value)), sol.value, y0)
+    return value, sol.result, sol.stats["num_steps"]
+
+
+def _is_result(result: Any, name: str) -> jax.Array:
+    return result == getattr(optx.RESULTS, name)
+
+
+def separable_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
+    """The separable solve: the nonlinear parameters by ``solver``, the colors in closed
+    form. Also says whether the closed form holds at the result (colors >= 0 and the
+    clamp inactive on the pixels used: it assumes the unclamped, linear image)."""
+    nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
+    parts = split(problem.params, u0)
+    un0 = jnp.concatenate([parts[k] for k in nonlinear]) if nonlinear else u0[:0]
+    if nonlinear:
+        lower = _lower([problem.params[k] for k in nonlinear], problem.log, u0.dtype)
+        un, result, steps = _run_solver(
+            lambda y, p: _separable(y, p)[0], solver, un0, problem, max_steps, lower, stored=True
+        )
+    else:
+        un, result, steps = un0, optx.RESULTS.successful, jnp.array(0)
+    linear_res, theta_l = _separable(un, problem)
+    theta = _assemble(problem, un, theta_l)
+    clamped = _residuals(theta, problem)
+    gap = jnp.max(jnp.abs(clamped - linear_res))
+    tol = 100 * jnp.finfo(theta.dtype).eps * (1 + jnp.max(jnp.abs(clamped)))
+    valid = (jnp.min(theta_l) >= 0) & (gap <= tol) & jnp.all(jnp.isfinite(theta))
+    return theta, result, steps, valid
+
+
+def plain_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
+    """The plain solve over all parameters; natural values at the result."""
+    lower = _lower(problem.params, problem.log, u0.dtype)
+    u, result, steps = _run_solver(_plain_residuals, solver, u0, problem, max_steps, lower)
+    return _natural(problem.params, u, problem.log), result, steps
+
+
+_solve_separable = eqx.filter_jit(separable_solve)
+
+
+_solve_plain = eqx.filter_jit(plain_solve)
+
+
+_jacobian = eqx.filter_jit(jacobian)
+
+
+def _precision(dtype: Any) -> Any:
+    """A float32 solve while float64 is on runs with float64 off: the solvers' own
+    scalars (step sizes, trust radii) would otherwise come out float64 and clash."""
+    if jnp.dtype(dtype) == jnp.float32 and jax.config.jax_enable_x64:
+        return jax.enable_x64(False)
+    return contextlib.nullcontext()
+
+
+@eqx.filter_jit
+def _rss_jit(theta: jax.Array, problem: _Problem) -> jax.Array:
+    return _sum_of_squares(_residuals(theta, problem))
+
+
+def _rss(theta: jax.Array, problem: _Problem) -> float:
+    return float(_rss_jit(theta, problem))
+
+
+def _shininess_at(problem: _Problem) -> int | None:
+    return shininess_index(problem.params)
+
+
+def _scan_starts(problem: _Problem, u0: jax.Array) -> jax.Array | None:
+    """``u0`` once per shininess of :data:`SHININESS_SCAN`, or None if the shininess is not
+    free or there are no colors to solve in closed form."""
+    at = _shininess_at(problem)
+    if at is None or not problem.linear:
+        return None
+    grid = jnp.asarray(SHININESS_SCAN, u0.dtype)
+    grid = jnp.log(grid) if problem.log else grid
+    return jnp.tile(u0, (len(SHININESS_SCAN), 1)).at[:, at].set(grid)
+
+
+def scan_costs(problem: _Problem, starts: jax.Array) -> jax.Array:
+    """The residual sum of squares of each start, its colors solved in closed form."""
+    nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
+
+    def cost(u: jax.Array) -> jax.Array:
+        parts = split(problem.params, u)
+        un = jnp.concatenate([parts[k] for k in nonlinear])
+        return _sum_of_squares(_separable(un, problem)[0])
+
+    return jax.vmap(cost)(starts)
+
+
+def shininess_scan(
+    problem: _Problem, u0: jax.Array, theta: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """``u0`` with the shininess of :data:`SHININESS_SCAN` that fits best (colors in closed
+    form for each), whether the scan applied and found a finite fit, its sum of squares,
+    and that of the closed-form fit at ``theta`` (natural: where a solve ended).
+    Traceable; ``u0`` itself where the scan does not apply."""
+    starts = _scan_starts(problem, u0)
+    if starts is None:
+        return u0, jnp.array(False), jnp.array(jnp.inf), jnp.array(jnp.inf)
+    u_end = _unconstrained(problem.params, theta, problem.log)
+    costs = scan_costs(problem, jnp.concatenate([starts, u_end[None]]))
+    found = jnp.any(jnp.isfinite(costs[:-1]))
+    best = jnp.argmin(costs[:-1])
+    return jnp.where(found, starts[best], u0), found, costs[best], costs[-1]
+
+
+_shininess_scan = eqx.filter_jit(shininess_scan)
+
+
+class _Single:
+    """The engine's runner for one item (``ds.fit``): each phase one jitted solve."""
+
+    def __init__(self, problem: _Problem, solver: Any, max_steps: int) -> None:
+        self.problem, self.solver, self.max_steps = problem, solver, max_steps
+        self.params, self.log = problem.params, problem.log
+        self.dtype = problem.views[0].target.dtype
+
+    def _u(self, u: np.ndarray) -> jax.Array:
+        return jnp.asarray(u[0], self.dtype)
+
+    def separable(self, rows: np.ndarray, u: np.ndarray) -> tuple:
+        theta, result, steps, valid = _solve_separable(
+            self.problem, self._u(u), self.solver, self.max_steps
+        )
+        return _rows(theta, status_code(result), steps, valid)
+
+    def plain(self, rows: np.ndarray, u: np.ndarray) -> tuple:
+        theta, result, steps = _solve_plain(self.problem, self._u(u), self.solver, self.max_steps)
+        return _rows(theta, status_code(result), steps)
+
+    def scan(self, rows: np.ndarray, u: np.ndarray, theta: np.ndarray) -> tuple:
+        out = _shininess_scan(self.problem, self._u(u), jnp.asarray(theta[0], self.dtype))
+        return _rows(*out)
+
+    def rss(self, rows: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        return np.array([_rss(jnp.asarray(theta[0], self.dtype), self.problem)])
+
+
+def _rows(*arrays: Any) -> tuple:
+    """Results of one solve as rows of a batch of one."""
+    return tuple(np.asarray(a)[None] for a in arrays)
+
+
+def _solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, separable: bool):
+    """The engine's phases (``_engine.drive``) for one item."""
+    out = drive(_Single(problem, solver, max_steps), np.asarray(u0, np.float64)[None], separable)
+    theta = jnp.asarray(out["theta"][0], problem.views[0].target.dtype)
+    return theta, int(out["code"][0]), int(out["steps"][0]), bool(out["fell_back"][0])

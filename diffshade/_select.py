@@ -97,17 +97,10 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._fit import (
-    FitResult,
-    View,
-    _as_views,
-    _quantum,
-    _rtol,
-    default_solver,
-    fit,
-    rounding_floor,
-)
+from ._fit import _as_views, _quantum, default_solver, fit
 from ._params import START_VALUES, get_leaf, parse, put_number, resolve, start_value
+from ._problem import View
+from ._report import FitResult, _rtol, rounding_floor
 from ._scene import Light, Scene
 
 CRITERIA = ("bic", "aic")
@@ -384,7 +377,7 @@ def criterion_text(noise: float | None, criterion: str) -> str:
 def _floor(views: list[View], fit_kwargs: dict) -> float:
     """The residuals' floor, as the fits' verdict takes it: the largest quantization of
     the views' targets, the rounding of a render in their precision, the solver's
-    tolerance (see ``diffshade._fit.rounding_floor``)."""
+    tolerance (see ``diffshade._report.rounding_floor``)."""
     out = 0.0
     for v in views:
         image = np.asarray(v.image)

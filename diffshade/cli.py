@@ -198,8 +198,8 @@ def _fit_batch(args: argparse.Namespace) -> None:
 
     import data_synth  # noqa: PLC0415
     import diffshade as ds  # noqa: PLC0415
-    from diffshade._fit import json_value  # noqa: PLC0415
     from diffshade._params import START_VALUES, allowed_names, get, param  # noqa: PLC0415
+    from diffshade._report import json_value  # noqa: PLC0415
 
     dataset = data_synth.load(args.dataset)
     done: set[str] = set()

@@ -8,7 +8,9 @@ plain solve, ``scipy.optimize.least_squares`` (methods "lm" and "trf") with
 finite-difference Jacobians on a NumPy renderer of the same scene written on component
 arrays, and Adam (optax, at most 5000 steps, jitted), to the same error or to the best
 error Adam reaches within its cap. Also: compile times, and a second ``diffshade fit``
-process on the same problem reusing compiled code from JAX's persistent cache.
+process on the same problem reusing compiled code from JAX's persistent cache. And a
+term the image lacks (``bench_bounds``): a Lambert target fitted with specular and
+shininess free, against the diffuse-only fit, and ``ds.select_model`` on it.
 
 Run: ``python experiments/bench_fit.py [--size 128] [--repeat 15] [--out FILE.json]``.
 """
@@ -92,6 +94,90 @@ def bench_diffshade(ds, target, size, repeat):
             "error": err,
             "method": r.method,
         }
+    return out
+
+
+LAMBERT_CODE = """
+import sys, time, json, numpy as np, jax
+jax.config.update("jax_enable_x64", True)
+import diffshade as ds
+ds.set_cpu_flags()
+size, what = int(sys.argv[1]), sys.argv[2]
+g = lambda v: (v, v, v, 1.0)
+sc = lambda **m: ds.Scene(viewport=ds.Viewport(size, size), geometry=ds.Sphere(),
+    lights=(ds.Light(position=(1.0, 1.0, 1.0, 0.0)),), material=ds.Material(**m))
+target = np.asarray(ds.render(sc(diffuse=g(0.5), specular=g(0.0))))
+start = sc(diffuse=g(0.4), specular=g(0.3), shininess=20.0)
+t0 = time.perf_counter()
+if what == "fit":
+    ds.fit((start, target), "material.ambient,material.diffuse,"
+           "material.specular,material.shininess")
+else:
+    ds.select_model((start, target))
+print(json.dumps({"seconds": time.perf_counter() - t0}))
+"""
+
+
+def lambert_scenes(ds, size):
+    g = lambda v: (v, v, v, 1.0)
+
+    def sc(**m):
+        return ds.Scene(
+            viewport=ds.Viewport(size, size),
+            geometry=ds.Sphere(),
+            lights=(ds.Light(position=(1.0, 1.0, 1.0, 0.0)),),
+            material=ds.Material(**m),
+        )
+
+    target = np.asarray(ds.render(sc(diffuse=g(0.5), specular=g(0.0))))
+    return sc, g, target
+
+
+def bench_bounds(ds, size, repeat):
+    """A term the image lacks: a Lambert target (specular 0) fitted with diffuse,
+    specular and shininess free from specular 0.3, shininess 20, against the
+    diffuse-only fit of the same target (warm solves, medians, one run); and
+    ``ds.select_model`` on it, warm against one warm fit of its largest candidate that
+    applies (ambient, diffuse, specular, shininess), and first calls in fresh processes
+    without a compilation cache."""
+    sc, g, target = lambert_scenes(ds, size)
+    start = sc(diffuse=g(0.4), specular=g(0.3), shininess=20.0)
+    start0 = sc(diffuse=g(0.4), specular=g(0.0), shininess=20.0)
+    largest = "material.ambient,material.diffuse,material.specular,material.shininess"
+    out = {}
+    for label, s, free in (
+        ("diffuse only", start0, "material.diffuse"),
+        ("diffuse, specular, shininess", start, FREE),
+        ("largest candidate", start, largest),
+    ):
+        r = ds.fit((s, target), free)
+        secs = [ds.fit((s, target), free).seconds for _ in range(repeat)]
+        wall = median_time(lambda s=s, free=free: ds.fit((s, target), free), repeat)
+        out[label] = {
+            "seconds": float(np.median(secs)),
+            "call_seconds": wall,
+            "steps": r.steps,
+            "status": r.status,
+            "at_bound": r.at_bound,
+        }
+    sel = ds.select_model((start, target))
+    out["select_model"] = {
+        "call_seconds": median_time(lambda: ds.select_model((start, target)), repeat),
+        "chosen": sel.name,
+    }
+    env = dict(os.environ, JAX_ENABLE_COMPILATION_CACHE="false")
+    for what in ("fit", "select"):
+        runs = []
+        for _ in range(3):
+            r = subprocess.run(
+                [sys.executable, "-c", LAMBERT_CODE, str(size), what],
+                capture_output=True,
+                text=True,
+                env=env,
+                check=True,
+            )
+            runs.append(json.loads(r.stdout.strip().splitlines()[-1])["seconds"])
+        out[f"first {what} in a fresh process"] = {"call_seconds": float(np.median(runs))}
     return out
 
 
@@ -240,6 +326,7 @@ def main() -> None:
     results.update(bench_scipy(target, args.size, args.repeat))
     results.update(bench_adam(ds, target, args.size))
     cache = bench_cache(ds, target, args.size)
+    bounds = bench_bounds(ds, args.size, args.repeat)
     default = results["diffshade default fit"]
     print(
         f"fit benchmark: {args.size}x{args.size} analytic sphere, 7 free parameters, "
@@ -260,10 +347,29 @@ def main() -> None:
         f"{cache[0]['compile_seconds']:.2f} s then {cache[1]['compile_seconds']:.2f} s "
         f"(process {cache[0]['process_seconds']:.1f} s then {cache[1]['process_seconds']:.1f} s)"
     )
+    only = bounds["diffuse only"]["seconds"]
+    print(f"  a Lambert target (specular 0), {args.size}x{args.size}, warm solves (medians):")
+    for label in ("diffuse only", "diffuse, specular, shininess", "largest candidate"):
+        b = bounds[label]
+        print(
+            f"    {label:30s} {1e3 * b['seconds']:8.2f} ms  {b['seconds'] / only:5.2f}x the "
+            f"diffuse-only solve; {b['steps']} steps, {b['status']}, at bound {b['at_bound']}"
+        )
+    big = bounds["largest candidate"]
+    first_sel = bounds["first select in a fresh process"]["call_seconds"]
+    first_fit = bounds["first fit in a fresh process"]["call_seconds"]
+    print(
+        f"    select_model: warm {1e3 * bounds['select_model']['call_seconds']:.1f} ms, "
+        f"{bounds['select_model']['call_seconds'] / big['call_seconds']:.2f}x one warm fit "
+        f"of its largest candidate (chose {bounds['select_model']['chosen']}); first call in "
+        f"a fresh process {first_sel:.2f} s, {first_sel / first_fit:.2f}x that candidate's "
+        "first fit"
+    )
     if args.out:
         meta = {"hardware": _common.hardware(), "versions": _common.versions()}
         _common.write_json(
-            args.out, {**meta, "size": args.size, "results": results, "cache": cache}
+            args.out,
+            {**meta, "size": args.size, "results": results, "cache": cache, "bounds": bounds},
         )
 
 

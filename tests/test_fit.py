@@ -12,7 +12,7 @@ import pytest
 from jax.test_util import check_grads
 
 import diffshade as ds
-from diffshade import _fit
+from diffshade import _engine, _fit, _params, _problem, _separable
 from tests.helpers import run_cli
 
 FREE = "material.diffuse,material.specular,material.shininess"
@@ -114,8 +114,8 @@ def test_a_saturated_gouraud_highlight_goes_on_with_the_plain_solve(glut_target,
     same clamp)."""
     s, img = glut_target
     calls = []
-    real = _fit._solve_separable
-    monkeypatch.setattr(_fit, "_solve_separable", lambda *a: calls.append(a) or real(*a))
+    real = _engine._solve_separable
+    monkeypatch.setattr(_engine, "_solve_separable", lambda *a: calls.append(a) or real(*a))
     start = lecture(
         ds.Material(diffuse=(0.7, 0.35, 0.6), specular=(0.6, 0.8, 1.3), shininess=40.0),
         geometry=s.geometry,
@@ -271,13 +271,13 @@ def test_other_optimistix_solvers_work(solver, target):
 def test_residual_gradients_in_unconstrained_space(target):
     """check_grads of the residual function (plain and separable) with respect to the
     unconstrained parameters, forward and reverse mode, float64."""
-    params = _fit.resolve(lecture(), FREE)
+    params = _params.resolve(lecture(), FREE)
     view, _ = _fit._prepare_view(0, ds.View(lecture(), target), jnp.float64, True, False)
     plain = _fit._Problem(views=(view,), params=params, linear=())
     sep = _fit._Problem(views=(view,), params=params, linear=(0, 1))
     u = _fit._unconstrained(params, jnp.asarray(TRUTH * np.array(STARTS[2])))
     check_grads(
-        lambda x: _fit._plain_residuals(x, plain),
+        lambda x: _problem._plain_residuals(x, plain),
         (u,),
         order=1,
         modes=("fwd", "rev"),
@@ -286,7 +286,7 @@ def test_residual_gradients_in_unconstrained_space(target):
         rtol=1e-5,
     )
     check_grads(
-        lambda x: _fit._separable(x, sep)[0],
+        lambda x: _separable._separable(x, sep)[0],
         (u[6:],),
         order=1,
         modes=("fwd", "rev"),

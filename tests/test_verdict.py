@@ -261,3 +261,23 @@ def test_select_model_on_a_lambert_image_chooses_no_specular():
     cands = {"diffuse": ["material.diffuse"], "both": ["material.ambient", "material.diffuse"]}
     sel = ds.select_model((s, image), cands)
     assert sel.fits["diffuse"].misfit is True and sel.name == "both"
+
+
+def test_misfit_experiment_quick(tmp_path):
+    """``experiments/misfit.py --quick`` (10 draws, 32x32): noise alone raises the flag
+    at most twice in each group of 10 fits; every target the model cannot explain is
+    flagged noise-free and in every draw at sigma 0.001. At sigma 0.01 a 32x32 image
+    hides some of them (measured: the mirror-vector lobe 1 and 4 of 10, GGX 0.3 rough
+    plastic 1 and 2): the full run's rates are in ``results/misfit``."""
+    import json
+
+    from tests.experiment_runs import run_script
+
+    r = run_script("misfit.py", tmp_path, "--seed", "3")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((tmp_path / "misfit.json").read_text())["summary"]
+    for key, s in summary.items():
+        if s["target"] == "own":
+            assert s["misfits"] <= 2, (key, s)
+        elif s["sigma"] < 0.01:
+            assert s["misfits"] == s["fits"], (key, s)

@@ -1,0 +1,92 @@
+"""The least-squares problem of a fit: views (a scene, its fragments, the targets and
+weights over the covered pixels), the free parameters, and the residuals.
+
+Bounded parameters are solved as they are (the default, bounded solver) or as ``log``
+(``_Problem.log``, for solvers without bounds); positions as they are.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ._geometry import Fragments, MeshFragments
+from ._params import Param, inject, lower_bound, split, to_natural, to_unconstrained
+from ._render import shade_samples
+from ._scene import Scene
+
+
+class View(NamedTuple):
+    """One image to fit: the scene that made it (holding this view's fixed values) and
+    the target image ``(H, W, C)``; ``weight`` (``(H, W)`` or ``(H, W, C)``) scales each
+    pixel's residual."""
+
+    scene: Scene
+    image: Any
+    weight: Any = None
+
+
+class _View(eqx.Module):
+    scene: Scene
+    frags: Fragments | MeshFragments
+    target: jax.Array
+    sqrt_w: jax.Array
+
+
+class _Problem(eqx.Module):
+    views: tuple[_View, ...]
+    params: tuple[Param, ...] = eqx.field(static=True)
+    linear: tuple[int, ...] = eqx.field(static=True)  # indices of closed-form colors
+    # Bounded parameters solved as log (solvers without bounds) or as they are.
+    log: bool = eqx.field(static=True, default=False)
+
+
+def _model(view: _View, scene: Scene) -> tuple[jax.Array, jax.Array]:
+    color, terms = shade_samples(scene, view.frags)
+    return color, terms
+
+
+def _residuals(theta: jax.Array, problem: _Problem) -> jax.Array:
+    out = []
+    for v in problem.views:
+        color, _ = _model(v, inject(v.scene, problem.params, theta))
+        out.append((v.sqrt_w * (color - v.target)).reshape(-1))
+    return jnp.concatenate(out)
+
+
+def _natural(params: Sequence[Param], u: jax.Array, log: bool = False) -> jax.Array:
+    return jnp.concatenate(
+        [to_natural(p, x, log) for p, x in zip(params, split(params, u), strict=True)]
+    )
+
+
+def _unconstrained(params: Sequence[Param], x: jax.Array, log: bool = False) -> jax.Array:
+    return jnp.concatenate(
+        [to_unconstrained(p, v, log) for p, v in zip(params, split(params, x), strict=True)]
+    )
+
+
+def _lower(params: Sequence[Param], log: bool, dtype: Any) -> jax.Array:
+    """The solved values' lower bounds: 0 for bounded parameters solved as they are."""
+    bounds = [lower_bound(p) if not log else -math.inf for p in params for _ in range(p.size)]
+    return jnp.asarray(bounds, dtype)
+
+
+def _plain_residuals(u: jax.Array, problem: _Problem) -> jax.Array:
+    return _residuals(_natural(problem.params, u, problem.log), problem)
+
+
+def jacobian(theta: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:
+    """Residuals and their Jacobian in natural parameters, at the optimum."""
+    J, r = jax.jacfwd(lambda t: (_residuals(t, problem),) * 2, has_aux=True)(theta)
+    return r, J
+
+
+def _sum_of_squares(r: jax.Array) -> jax.Array:
+    """The residual sum of squares; inf where a residual is not finite."""
+    return jnp.sum(jnp.where(jnp.isfinite(r), r * r, jnp.inf))

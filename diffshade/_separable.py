@@ -1,0 +1,180 @@
+"""Separable least squares (variable projection): for given nonlinear parameters, the
+free colors in closed form, as nonnegative least squares per channel.
+
+The unclamped image is linear in the colors: setting each free color to 1 in one
+lighting evaluation gives its basis image, and the fixed remainder is the rest. Color
+k's value in channel c multiplies basis ``B[k][:, c]``, so each channel is a small
+K x K weighted problem, solved for all channels at once by :func:`nnls_solve`.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from ._params import Param, inject, split
+from ._problem import _model, _natural, _Problem
+
+
+def _owner_of_part(part: str, light: int | None, linear: Sequence[Param]) -> int | None:
+    """Which free color multiplies a part of the lighting equation (or None: fixed)."""
+    wanted = {
+        "emission": ["material.emission"],
+        "global_ambient": ["material.ambient", "light_model.ambient"],
+        "ambient": ["material.ambient", f"lights[{light}].ambient"],
+        "diffuse": ["material.diffuse", f"lights[{light}].diffuse"],
+        "specular": ["material.specular", f"lights[{light}].specular"],
+    }[part]
+    for k, p in enumerate(linear):
+        if p.name in wanted:
+            return k
+    return None
+
+
+def _parts(terms: Any) -> list[tuple[str, int | None, jax.Array]]:
+    out = [("emission", None, terms.emission), ("global_ambient", None, terms.global_ambient)]
+    for i, (a, d, s) in enumerate(zip(terms.ambient, terms.diffuse, terms.specular, strict=True)):
+        out += [("ambient", i, a), ("diffuse", i, d), ("specular", i, s)]
+    return out
+
+
+def _bases(theta_n: jax.Array | None, problem: _Problem) -> list[tuple[jax.Array, jax.Array]]:
+    """Per view: the basis images (K of shape ``(n, C)``) of the K free colors (each color set to
+    1, one lighting evaluation, its parts sorted by the color they scale) and the fixed
+    remainder ``(n, C)``."""
+    nonlinear = [p for k, p in enumerate(problem.params) if k not in problem.linear]
+    linear = [problem.params[k] for k in problem.linear]
+    out = []
+    for v in problem.views:
+        scene = v.scene if theta_n is None else inject(v.scene, nonlinear, theta_n)
+        scene = inject(scene, linear, jnp.ones(sum(p.size for p in linear), scene.dtype))
+        _, terms = _model(v, scene)
+        b = jnp.zeros_like(v.target)
+        basis = [jnp.zeros_like(v.target) for _ in linear]
+        for part, light, value in _parts(terms):
+            k = _owner_of_part(part, light, linear)
+            if k is None:
+                b = b + value
+            else:
+                basis[k] = basis[k] + value
+        out.append((basis, b))
+    return out
+
+
+def _spd_solve(G: list[list[jax.Array]], b: list[jax.Array]) -> list[jax.Array]:
+    """Solve ``G x = b`` for a small symmetric positive definite G, written out (a
+    Cholesky factorization unrolled over K x K scalars, each an array over channels):
+    cheap to compile and to differentiate, unlike a batched LAPACK call."""
+    K = len(b)
+    L = [[None] * K for _ in range(K)]
+    for i in range(K):
+        for j in range(i + 1):
+            acc = G[i][j] - sum((L[i][m] * L[j][m] for m in range(j)), 0.0)
+            if i == j:
+                L[i][i] = jnp.sqrt(jnp.maximum(acc, jnp.finfo(acc.dtype).tiny))
+            else:
+                L[i][j] = acc / L[j][j]
+    z = []
+    for i in range(K):
+        z.append((b[i] - sum((L[i][m] * z[m] for m in range(i)), 0.0)) / L[i][i])
+    x: list[Any] = [None] * K
+    for i in reversed(range(K)):
+        x[i] = (z[i] - sum((L[m][i] * x[m] for m in range(i + 1, K)), 0.0)) / L[i][i]
+    return x
+
+
+NNLS_MAX_COLORS = 6
+
+
+def nnls_solve(G: list[list[jax.Array]], b: list[jax.Array], tie: Any = 0.0) -> list[jax.Array]:
+    """Nonnegative least squares ``min x^T G x - 2 b^T x`` over ``x >= 0`` for K <=
+    :data:`NNLS_MAX_COLORS` unknowns (each an array over channels), exactly, by
+    enumeration: the minimum is the unconstrained solution on its support, so it is the
+    cheapest feasible one among the 2^K supports (each solved with the rows and columns
+    outside it replaced by the identity); a larger support must be cheaper by more than
+    ``tie`` (rounding) to win over a smaller one. Traceable and vmappable; the derivative is
+    that of the chosen support's solve. More unknowns: the unconstrained solution (the
+    caller checks its sign)."""
+    K = len(b)
+    if K > NNLS_MAX_COLORS:
+        return _spd_solve(G, b)
+    best_cost = best = None
+    for mask in sorted(range(1, 2**K), key=lambda m: bin(m).count("1")):
+        on = [bool(mask >> k & 1) for k in range(K)]
+        Gs = [
+            [
+                G[i][j] if on[i] and on[j] else (jnp.ones_like(G[i][i]) if i == j else 0.0)
+                for j in range(K)
+            ]
+            for i in range(K)
+        ]
+        xs = _spd_solve(Gs, [b[k] if on[k] else jnp.zeros_like(b[k]) for k in range(K)])
+        xs = [x if on[k] else jnp.zeros_like(x) for k, x in enumerate(xs)]
+        feasible = functools.reduce(jnp.logical_and, [x >= 0 for x in xs])
+        cost = jnp.where(feasible, -sum(b[k] * xs[k] for k in range(K) if on[k]), jnp.inf)
+        if best is None:
+            best_cost, best = cost, xs
+        else:
+            # Supports in order of size: a tie (a color exactly 0 in a larger support)
+            # keeps the smaller one.
+            better = cost < best_cost - tie
+            best = [jnp.where(better, x, y) for x, y in zip(xs, best, strict=True)]
+            best_cost = jnp.where(better, cost, best_cost)
+    # x = 0 (the empty support) where no support is feasible with a lower cost than 0.
+    none = ~(best_cost < -tie)
+    return [jnp.where(none, 0.0, x) for x in best]
+
+
+def _separable(u_nonlinear: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:
+    """Variable projection: the closed-form colors for given nonlinear parameters, and
+    the residuals there. Color k's value in channel c multiplies basis ``B[k][:, c]``,
+    so each channel is a K x K weighted least-squares problem, solved for all channels
+    at once."""
+    nonlinear = [p for k, p in enumerate(problem.params) if k not in problem.linear]
+    theta_n = _natural(nonlinear, u_nonlinear, problem.log) if nonlinear else None
+    bases = _bases(theta_n, problem)
+    K = len(problem.linear)
+    pairs = [(k, j) for k in range(K) for j in range(k, K)]
+    sums = 0.0
+    for (B, b), v in zip(bases, problem.views, strict=True):
+        w = v.sqrt_w**2
+        y = v.target - b
+        prods = [w * B[k] * B[j] for k, j in pairs] + [w * B[k] * y for k in range(K)]
+        sums = sums + jnp.sum(jnp.stack([*prods, w * y * y]), axis=1)  # (M, C): one reduction
+    gram = {pair: sums[m] for m, pair in enumerate(pairs)}
+    # A tiny ridge keeps a color without any visible effect at 0 instead of NaN.
+    top = jnp.max(jnp.stack([gram[k, k] for k in range(K)]), axis=0)
+    ridge = 1e-14 * top + jnp.finfo(top.dtype).tiny
+    G = [
+        [gram[min(k, j), max(k, j)] + (ridge if k == j else 0.0) for j in range(K)]
+        for k in range(K)
+    ]
+    # Supports that differ in cost by rounding only tie (the smaller one wins).
+    tie = 64 * jnp.finfo(top.dtype).eps * sums[-1]
+    theta = nnls_solve(G, [sums[len(pairs) + k] for k in range(K)], tie)  # K arrays over C
+    res = []
+    for (B, b), v in zip(bases, problem.views, strict=True):
+        pred = b + sum(B[k] * theta[k] for k in range(K))
+        res.append((v.sqrt_w * (pred - v.target)).reshape(-1))
+    return jnp.concatenate(res), jnp.concatenate(theta)  # color k's channels, in order
+
+
+def _assemble(problem: _Problem, u_nonlinear: jax.Array, theta_l: jax.Array) -> jax.Array:
+    """Natural values of all parameters from the nonlinear (unconstrained) and linear
+    (closed-form) parts, in the order of ``problem.params``."""
+    nonlinear = [p for k, p in enumerate(problem.params) if k not in problem.linear]
+    theta_n = split(nonlinear, _natural(nonlinear, u_nonlinear, problem.log)) if nonlinear else []
+    theta_lin = split([problem.params[k] for k in problem.linear], theta_l)
+    out, ni, li = [], 0, 0
+    for k in range(len(problem.params)):
+        if k in problem.linear:
+            out.append(theta_lin[li])
+            li += 1
+        else:
+            out.append(theta_n[ni])
+            ni += 1
+    return jnp.concatenate(out)
