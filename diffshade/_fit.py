@@ -275,14 +275,11 @@ def fit(
         t0 = time.perf_counter()
         theta, result, steps, fell_back = _solve(problem, u0, solver, max_steps, use_separable)
         seconds = time.perf_counter() - t0
+    # ``seconds`` is this call's wall time of the solve, compilation included on a first
+    # call (JAX's compile events overlap, so no solve time is subtracted from it);
+    # ``compile_seconds`` adds up those events. ``fit_batch`` reports the same way.
     compile_seconds = clock.seconds
     with _precision(dtype):
-        if compile_seconds > 0:
-            # First call of this problem structure: the compile events overlap (nested
-            # tracing), so elapsed minus compile time says nothing; time a warm run.
-            t0 = time.perf_counter()
-            theta, result, steps, fell_back = _solve(problem, u0, solver, max_steps, use_separable)
-            seconds = time.perf_counter() - t0
         r, J = _jacobian(theta, problem)
     return _report(
         problem,

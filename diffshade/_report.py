@@ -37,7 +37,9 @@ class FitResult:
     whose standard errors are then null. ``misfit`` says whether the model fails to
     explain the images (see ``_verdict``; None where no pixel carries information),
     with the figures in ``fit_quality``; the standard errors mean something only where
-    it is False. ``report`` says all this in sentences.
+    it is False. ``report`` says all this in sentences. ``seconds``: the wall time of
+    the solve in this call, compilation included on a first call; ``compile_seconds``:
+    JAX's compile events within it (for a batch item, both its share of the batch's).
     """
 
     scene: Scene
