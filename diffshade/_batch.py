@@ -453,6 +453,7 @@ def fit_batch(
                         seconds / B,
                         compile_seconds / B,
                         scenes=False,
+                        start=theta0[row],
                     )
                 )
     items = []

@@ -258,11 +258,17 @@ def _report(
     seconds: float,
     compile_seconds: float,
     scenes: bool = True,
+    start: np.ndarray | None = None,
 ) -> FitResult:
     """The result of one item's fit. ``r`` and ``J``: residuals and Jacobian (natural
     parameters) at ``theta``; ``scenes``: also build the fitted scenes (a batch item
-    goes without: its ``scene`` is the first view's template, ``scenes`` empty)."""
+    goes without: its ``scene`` is the first view's template, ``scenes`` empty);
+    ``start``: the values reported where the solve gives none (not finite, or no pixel
+    carries information), by default the first view's."""
     theta = np.asarray(theta, dtype=np.float64)
+    start = np.asarray(
+        initial(views[0].scene, params) if start is None else start, dtype=np.float64
+    )
     used = np.concatenate([np.asarray(v.sqrt_w).reshape(-1) > 0 for v in problem.views])
     images = _residual_images(problem, r)
     r, J = r[used], J[used]
@@ -270,13 +276,13 @@ def _report(
     status = status_name(result)
     finite = bool(np.all(np.isfinite(theta)) and np.all(np.isfinite(J)) and np.all(np.isfinite(r)))
     if not finite:  # never hand back NaN: report the start instead
-        theta = np.asarray(initial(views[0].scene, params), dtype=np.float64)
+        theta = start
         J = np.nan_to_num(J)
         r = np.nan_to_num(r)
         status = "nonfinite" if status == "successful" else status
     if n == 0:
         status = "no_information"
-        theta = np.asarray(initial(views[0].scene, params), dtype=np.float64)
+        theta = start
     rss = float(r @ r)
     rms = math.sqrt(rss / n) if n else float("nan")
     # Numbers on their bound are fixed there: the rest is fitted (and uncertain) given them.
