@@ -100,9 +100,8 @@ class FitResult:
         """A readable table: value and standard error per parameter, then the status."""
         lines = [f"{'parameter':34s} {'value':>26s} {'std. error':>26s}"]
         for name in self.params:
-            lines.append(
-                f"{name:34s} {_fmt(self.params[name]):>26s} {_fmt(self.stderr[name]):>26s}"
-            )
+            err = "at its bound" if name in self.at_bound else _fmt(self.stderr[name])
+            lines.append(f"{name:34s} {_fmt(self.params[name]):>26s} {err:>26s}")
         lines.append(
             f"status {self.status} after {self.steps} steps ({self.method}); residual RMS "
             f"{self.rms:.3g} over {self.residuals} samples; noise {self.noise:.3g} "
