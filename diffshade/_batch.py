@@ -333,8 +333,8 @@ def fit_batch(
             vals.append(a)
         fixed_params.append(tuple(ps))
         fixed_values.append(vals)
-    colors = closed_form_colors(params, separable)
-    use_separable = bool(colors)
+    use_separable = bool(closed_form_colors(params, separable))
+    colors = closed_form_colors(params, "auto")  # also for the shininess scan
 
     # Templates (fragments once per view), then per-item targets and weights.
     targets, weights = [], []
@@ -407,6 +407,7 @@ def fit_batch(
         max_steps=max_steps,
         round_steps=round_steps,
         use_separable=use_separable,
+        scans=bool(colors),
     )
     u0 = to_solved(params, theta0, problem.log)
     with _precision(dtype), _CompileClock() as clock:

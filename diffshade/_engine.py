@@ -55,6 +55,7 @@ class Runner(Protocol):
 
     params: tuple[Param, ...]
     log: bool
+    scans: bool  # whether colors can be solved in closed form for the shininess scan
 
     def separable(self, rows: np.ndarray, u: np.ndarray) -> tuple: ...  # theta, code, steps, valid
 
@@ -127,6 +128,20 @@ def drive(runner: Runner, u0: np.ndarray, separable: bool) -> dict[str, np.ndarr
     fell_back = np.zeros(B, bool)
     if not separable:
         theta, code, steps = runner.plain(rows, u0)
+        theta, code, steps = (np.array(a) for a in (theta, code, steps))
+        if shininess_index(params) is not None and runner.scans:
+            # A bounded shininess can end on 0 from a start far above the truth (the
+            # specular then a constant term): restart from the scan where it fits better.
+            restart, found, scan, end = runner.scan(rows, u0, theta)
+            todo = np.flatnonzero(found & (scan < end * (1 - 1e-6)))
+            if todo.size:
+                th2, c2, st2 = runner.plain(todo, restart[todo])
+                steps[todo] += st2
+                better = (runner.rss(todo, th2) < runner.rss(todo, theta[todo])) & (
+                    np.all(np.isfinite(th2), axis=1)
+                )
+                keep = todo[better]
+                theta[keep], code[keep] = th2[better], c2[better]
         return {"theta": theta, "code": code, "steps": steps, "fell_back": fell_back}
     theta, code, steps, valid = runner.separable(rows, u0)
     theta, code, steps, valid = (np.array(a) for a in (theta, code, steps, valid))
@@ -305,10 +320,10 @@ def scan_costs(problem: _Problem, starts: jax.Array) -> jax.Array:
 def shininess_scan(
     problem: _Problem, u0: jax.Array, theta: jax.Array
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """``u0`` with the shininess of :data:`SHININESS_SCAN` that fits best (colors in closed
-    form for each), whether the scan applied and found a finite fit, its sum of squares,
-    and that of the closed-form fit at ``theta`` (natural: where a solve ended).
-    Traceable; ``u0`` itself where the scan does not apply."""
+    """``u0`` with the shininess of :data:`SHININESS_SCAN` that fits best and the colors
+    in closed form there, whether the scan applied and found a finite fit, its sum of
+    squares, and that of the closed-form fit at ``theta`` (natural: where a solve
+    ended). Traceable; ``u0`` itself where the scan does not apply."""
     starts = _scan_starts(problem, u0)
     if starts is None:
         return u0, jnp.array(False), jnp.array(jnp.inf), jnp.array(jnp.inf)
@@ -316,7 +331,15 @@ def shininess_scan(
     costs = scan_costs(problem, jnp.concatenate([starts, u_end[None]]))
     found = jnp.any(jnp.isfinite(costs[:-1]))
     best = jnp.argmin(costs[:-1])
-    return jnp.where(found, starts[best], u0), found, costs[best], costs[-1]
+    # The start at the best shininess, its colors the closed form's there (the separable
+    # solve ignores them; a plain solve starts from them).
+    nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
+    parts = split(problem.params, starts[best])
+    un = jnp.concatenate([parts[k] for k in nonlinear])
+    full = _assemble(problem, un, _separable(un, problem)[1])
+    start = _unconstrained(problem.params, full, problem.log)
+    start = jnp.where(jnp.all(jnp.isfinite(start)), start, starts[best])
+    return jnp.where(found, start, u0), found, costs[best], costs[-1]
 
 
 _shininess_scan = eqx.filter_jit(shininess_scan)
@@ -328,6 +351,7 @@ class _Single:
     def __init__(self, problem: _Problem, solver: Any, max_steps: int) -> None:
         self.problem, self.solver, self.max_steps = problem, solver, max_steps
         self.params, self.log = problem.params, problem.log
+        self.scans = bool(problem.linear)
         self.dtype = problem.views[0].target.dtype
 
     def _u(self, u: np.ndarray) -> jax.Array:

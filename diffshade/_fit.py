@@ -258,8 +258,8 @@ def fit(
         raise ValueError(
             f"solver must be an optimistix least-squares solver or minimiser, got {solver!r}"
         )
-    colors = closed_form_colors(params, separable)
-    use_separable = bool(colors)
+    use_separable = bool(closed_form_colors(params, separable))
+    colors = closed_form_colors(params, "auto")  # also for the shininess scan
     prepared = [_prepare_view(k, v, dtype, exclude_saturated, srgb) for k, v in enumerate(views)]
     problem = _Problem(
         views=tuple(p[0] for p in prepared),
