@@ -79,7 +79,7 @@ class FitResult:
             "status": self.status,
             "converged": self.converged,
             "steps": self.steps,
-            "rms": self.rms,
+            "rms": self.rms if math.isfinite(self.rms) else None,
             "seconds": self.seconds,
             "compile_seconds": self.compile_seconds,
             "undetermined": self.undetermined,
