@@ -10,7 +10,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import optimistix as optx
 import pytest
 
 import diffshade as ds
@@ -132,19 +131,26 @@ def _bad_start_problem():
 
 
 def test_multi_start_rescues_a_bad_start():
-    """From shininess 0.01 a single plain start of optimistix's Levenberg-Marquardt (in
-    log space) ends far off; 6 starts find the truth. (The default bounded solver gets
-    there from the one start.)"""
-    bad, img, want = _bad_start_problem()
-    lm = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12)
-    one = ds.fit_batch([(bad, img)], FREE, lm, separable=False)
-    many = ds.fit_batch([(bad, img)], FREE, lm, starts=6, seed=1, separable=False)
-    default = ds.fit_batch([(bad, img)], FREE, separable=False)
-    np.testing.assert_allclose(default.values[0], want, rtol=1e-6)
-    assert np.max(np.abs(one.values[0] / want - 1)) > 1e-3
+    """The shininess alone from 0.01 (colors known): a single start of Gauss-Newton in
+    log space ends singular; of 6 starts one finds the truth and wins. (Where colors
+    are free too, the shininess scan rescues such a start without multi-start; so does
+    the default bounded solver here.)"""
+    bad, img, _ = _bad_start_problem()
+    known = ds.Scene(
+        viewport=bad.viewport,
+        geometry=bad.geometry,
+        lights=bad.lights,
+        material=ds.Material(diffuse=(0.5, 0.4, 0.3), specular=0.6, shininess=0.01),
+    )
+    gn = ds.make_solver("gn")
+    one = ds.fit_batch([(known, img)], "material.shininess", gn)
+    many = ds.fit_batch([(known, img)], "material.shininess", gn, starts=6, seed=1)
+    default = ds.fit_batch([(known, img)], "material.shininess")
     assert one.status[0] != "successful"
-    np.testing.assert_allclose(many.values[0], want, rtol=1e-6)
+    np.testing.assert_allclose(many.values[0], [25.0], rtol=1e-6)
+    np.testing.assert_allclose(default.values[0], [25.0], rtol=1e-6)
     assert many.start[0] != 0
+    assert many.status[0] == "successful"
 
 
 def test_separable_batch_restarts_from_a_shininess_scan():
