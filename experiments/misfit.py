@@ -11,15 +11,24 @@ plastic spheres from Mitsuba 3 (``scalar_rgb``, pixel centres, GGX roughness 0.1
 0.3), each with the same noise? Fitted: diffuse RGB, specular RGB and shininess, 64x64
 analytic sphere, light 0 directional at (1, 1, 1), float64.
 
-Answer: see ``results/misfit/findings.md`` (written by the run, with the figures).
+Answer (100 draws per noisy target, 64x64, seed 0; AMD EPYC, 2 cores; 73 s): noise
+alone was called a misfit in 1 to 2 of 100 fits in each setting (sigma 0.001 and 0.01,
+noise given or not), as a 1% level should. Every target the model cannot explain was
+flagged noise-free and in 100 of 100 draws at sigma 0.001, and at sigma 0.01 all but
+the roughest plastic (GGX 0.3: 75 of 100 without the noise level, 84 with it), whose
+difference from a Blinn lobe is then within the noise of a 64x64 image. Per target and
+noise: ``results/misfit/findings.md``; per fit: ``misfit.csv``.
 
 Run: ``python experiments/misfit.py [--draws 100] [--size 64] [--seed 0] [--out DIR]
-[--quick]``. Noise-free targets are fitted once, noisy ones ``--draws`` times.
+[--quick]``. Noise-free targets are fitted once, noisy ones ``--draws`` times. Writes
+``misfit.csv`` (one row per fit), ``misfit.json`` (settings, summary, hardware) and
+``findings.md``.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import os
 import sys
 import time
@@ -137,10 +146,13 @@ def main() -> None:
             "versions": _common.versions(),
             "settings": {"draws": args.draws, "size": args.size, "seed": args.seed},
             "summary": summary,
-            "rows": rows,
             "timing_s": seconds,
         },
     )
+    with (args.out / f"{NAME}.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
     (args.out / "findings.md").write_text(findings)
     print(findings)
 

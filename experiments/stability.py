@@ -25,35 +25,32 @@ the residual RMS is above 1.05 x the truth's + 1e-5: a worse local minimum) and
 the image does not pin them down).
 
 Remedies, on the start, shininess and light grids (plus noise for float32), with the
-same draws: multi-start (``ds.fit_batch(starts=K)``, its default Gauss-Newton then LM,
-K = 1 and 4), coarse-to-fine (``ds.fit(coarse_to_fine=2)``), damping and tolerances
-(IndirectLevenbergMarquardt; LM with a cautious trust region: initial damping 1e3,
-growth 2, shrink 0.1; LM with rtol 1e-6 / atol 1e-8; against LM, GN and Dogleg in the
-base grid) and float32 against float64.
+same draws: multi-start (``ds.fit_batch(starts=K)``, the engine of ``ds.fit``, K = 1 and
+4), coarse-to-fine (``ds.fit(coarse_to_fine=2)``), damping and tolerances
+(IndirectLevenbergMarquardt; optimistix's LM, in log space, with a cautious trust
+region: initial damping 1e3, growth 2, shrink 0.1, and with rtol 1e-6 / atol 1e-8;
+against the default bounded LM, GN and Dogleg in the base grid) and float32 against
+float64.
 
-Answer (full run, 2-core AMD EPYC shared with other jobs, JAX 0.10.2; 203 items, 4022
-fits in 7.6 min; the numbers in ``results/stability/findings.md``): the separable solves
-are the robust ones. LM, GN and Dogleg separable succeed in 99-100% of the 203 grid items
-(starts 1.1x to 100x off on either side, noise up to 0.05, shininess 1 to 1e4, the light
-up to 170 degrees from the viewer, up to 10x over-exposure, 16 to 256 px); their only
-failures are a shininess-1000 highlight on a 16x16 image (a few pixels: the fit ends
-undetermined). A separable solve that fails restarts from a coarse shininess scan (ds.fit
-and fit_batch alike), which is what makes starts 30x-100x below the truth succeed
-(12/12). BFGS separable fails at shininess 1e4, 10x saturation and tiny highlights (94%),
-Adam separable reaches the step limit 3 times (99%). The plain solves (all 7 numbers by
-the solver) fail first: GN from a start factor of 3 (NaN, divergence, singular; 77%
-overall), Dogleg from 5 (87%), BFGS from 10 (wrong minima, 89%), Adam plain from 10 and
-at 3x saturation (87%); plain LM only at factor 100 (1 of 203). Noise up to sigma 0.05
-breaks no float64 fit (every parameter within 5 standard errors). Remedies, on the start,
-shininess and light grids with the same draws: multi-start (fit_batch, K=4) fixes the
-last plain-LM failure (99% -> 100%; separable K=1 is already 100%); coarse-to-fine fixes
-nothing (separable and plain LM unchanged, GN plain 71% -> 65%, BFGS plain 5 fixed and 5
-broken); damping: a cautious trust region and rtol 1e-6 change nothing for LM,
-IndirectLM plain is worse (99% -> 95%, wrong minima at shininess 1e4); float32 costs
-robustness: LM separable 100% -> 88% and LM plain 99% -> 84% (shininess >= 1000 and the
-light at 170 degrees undetermined at float32 precision), GN plain 76% -> 9%, where most
-failures are accurate fits that hit the step limit because the tolerances (rtol 1e-10,
-atol 1e-12) are below float32's resolution.
+Answer (full run on the bounded engine, 2-core AMD EPYC shared with other jobs, JAX
+0.10.2; 203 items, 4022 fits in 9.3 min; the numbers in ``results/stability/findings.md``):
+the separable solves are the robust ones: LM (the default, bounded), GN, Dogleg and
+Adam separable succeed in 100% of the 203 grid items (starts 1.1x to 100x off on either
+side, noise up to 0.05, shininess 1 to 1e4, the light up to 170 degrees from the viewer,
+up to 10x over-exposure, 16 to 256 px), BFGS separable in 97% (the step limit at
+shininess 1e4 and 10x saturation). The shininess-scan restart now follows every solve
+whose closed-form fit the scan beats, plain ones too, which lifted the plain solves:
+GN plain 100% (77% before), Dogleg plain 100% (87%), BFGS plain 97% (89%), Adam plain
+90% (87%). The bounded LM plain is at 97% (optimistix's LM in log space had 99%): its 4
+wrong minima and 3 undetermined fits are at true shininess 1e4 and 10x saturation,
+where a bounded shininess can take steps that a logarithm would not; optimistix's LM
+(the cautious and the rtol 1e-6 variants) fixes those 4 on the same items. Multi-start
+(K = 4) fixes none of them; coarse-to-fine fixes nothing for LM, breaks 4 GN plain fits
+and fixes 3 BFGS plain ones. Noise up to sigma 0.05 breaks no float64 fit. float32 costs
+robustness: LM separable 100% -> 89% (shininess >= 1000 and the light at 170 degrees
+undetermined at float32 precision), GN plain 100% -> 9%, where most failures are
+accurate fits that hit the step limit because the tolerances (rtol 1e-10, atol 1e-12)
+are below float32's resolution.
 
 Run:  ``python experiments/stability.py [--out DIR] [--seed N] [--size 64]
 [--sizes 16,32,64,128,256] [--solvers lm,gn,dogleg,bfgs,adam] [--draws N] [--quick]
@@ -300,7 +297,7 @@ def method_label(m: dict) -> str:
         "ilm": "IndirectLM",
         "lm-cautious": "LM cautious",
         "lm-rtol1e-6": "LM rtol 1e-6",
-        "default": "batch GN+LM",
+        "default": "batch",
     }
     text = f"{names.get(m['solver'], m['solver'])} {'sep' if m['mode'] == 'separable' else 'plain'}"
     if m.get("c2f"):
