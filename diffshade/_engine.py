@@ -46,7 +46,7 @@ from ._status import codes as status_code
 
 SUCCESSFUL = int(np.asarray(RESULTS.successful._value))
 MAX_STEPS = names().index("nonlinear_max_steps_reached")
-SHININESS_SCAN = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
+SHININESS_SCAN = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0, 10000.0, 30000.0)
 
 
 class Runner(Protocol):
