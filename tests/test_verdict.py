@@ -17,14 +17,16 @@ V = ds.Viewport(64, 64)
 FREE = "material.diffuse,material.specular,material.shininess"
 
 
-def scene(viewport=V, **material):
+def scene(viewport=V, specular_model="blinn", light_model=None, **material):
+    """The analytic sphere under one directional light, no ambient unless given."""
     material.setdefault("ambient", (0.0, 0.0, 0.0, 1.0))
     return ds.Scene(
         viewport=viewport,
         geometry=ds.Sphere(),
         lights=(ds.Light(position=(1.0, 1.0, 1.0, 0.0)),),
-        light_model=ds.LightModel(ambient=(0.0, 0.0, 0.0, 1.0)),
+        light_model=light_model or ds.LightModel(ambient=(0.0, 0.0, 0.0, 1.0)),
         material=ds.Material(**material),
+        specular_model=specular_model,
         clamp=False,
     )
 
@@ -158,10 +160,7 @@ def test_rounding_is_never_a_misfit():
 
 
 def test_the_mirror_vector_lobe_fitted_with_blinn_is_a_misfit():
-    truth = ds.Scene(
-        **{**_fields(scene(diffuse=GRAY(0.5), specular=GRAY(0.5), shininess=25.0))},
-        specular_model="phong",
-    )
+    truth = scene(diffuse=GRAY(0.5), specular=GRAY(0.5), shininess=25.0, specular_model="phong")
     r = ds.fit((scene(**START), np.asarray(ds.render(truth))), FREE)
     assert r.misfit is True
     assert r.to_json()["stderr_trustworthy"] is False
@@ -205,17 +204,6 @@ def test_mitsuba_lambert_is_explained_and_rough_plastic_is_not():
         assert r.to_json()["stderr_trustworthy"] is False
 
 
-def _fields(s: ds.Scene) -> dict:
-    return dict(
-        viewport=s.viewport,
-        geometry=s.geometry,
-        lights=s.lights,
-        light_model=s.light_model,
-        material=s.material,
-        clamp=s.clamp,
-    )
-
-
 def test_fit_and_fit_batch_agree_item_by_item():
     """One engine: ds.fit and ds.fit_batch on the same items (a full model, a Lambert
     target whose specular ends on its bound, a mirror-vector target that misfits, an
@@ -225,10 +213,7 @@ def test_fit_and_fit_batch_agree_item_by_item():
     lambert = np.asarray(ds.render(scene(diffuse=GRAY(0.5), specular=GRAY(0.0))))
     mirror = np.asarray(
         ds.render(
-            ds.Scene(
-                **_fields(scene(diffuse=GRAY(0.5), specular=GRAY(0.5), shininess=25.0)),
-                specular_model="phong",
-            )
+            scene(diffuse=GRAY(0.5), specular=GRAY(0.5), shininess=25.0, specular_model="phong")
         )
     )
     empty = np.full_like(full, np.nan)
@@ -252,8 +237,14 @@ def test_select_model_on_a_lambert_image_chooses_no_specular():
     floor ties them, and the smaller model wins; a misfitting candidate (diffuse only,
     no ambient, on an image with ambient) is never chosen over one that explains."""
     v = ds.Viewport(64, 64)
-    s = scene(v, ambient=GRAY(0.2), diffuse=GRAY(0.5), specular=GRAY(0.0), shininess=20.0)
-    s = ds.Scene(**{**_fields(s), "light_model": ds.LightModel()})
+    s = scene(
+        v,
+        light_model=ds.LightModel(),
+        ambient=GRAY(0.2),
+        diffuse=GRAY(0.5),
+        specular=GRAY(0.0),
+        shininess=20.0,
+    )
     image = np.asarray(ds.render(s))
     sel = ds.select_model((s, image))
     assert sel.name == "ambient+diffuse", sel.summary()
