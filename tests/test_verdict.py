@@ -272,3 +272,29 @@ def test_misfit_experiment_quick(tmp_path):
             assert s["misfits"] <= 2, (key, s)
         elif s["sigma"] < 0.01:
             assert s["misfits"] == s["fits"], (key, s)
+
+
+def test_a_plain_solve_restarts_from_the_scan_where_it_ends_on_a_wrong_bound():
+    """From a shininess 30x above the truth the bounded plain solve runs the shininess
+    to its bound 0 (the specular then a constant term): measured, shininess 0 and a
+    relative error of 29. The shininess scan beats that, and the restart from it
+    recovers the truth."""
+    truth = np.array([0.5, 0.4, 0.3, 0.4, 0.5, 0.6, 25.0])
+    signs = np.array([-1, 1, 1, 1, 1, 1, 1])
+    start = truth * 30.0**signs
+
+    def at(v):  # GL's default ambient terms and the clamp, as stability.py's scenes
+        return ds.Scene(
+            viewport=V,
+            geometry=ds.Sphere(),
+            lights=(ds.Light(position=(1.0, 1.0, 1.0, 0.0)),),
+            material=ds.Material(
+                diffuse=(*v[:3], 1.0), specular=(*v[3:6], 1.0), shininess=float(v[6])
+            ),
+        )
+
+    image = np.asarray(ds.render(at(truth)))
+    r = ds.fit((at(start), image), FREE, separable=False)
+    assert r.status == "successful"
+    np.testing.assert_allclose(r.values, truth, rtol=1e-6)
+    assert r.at_bound == []
