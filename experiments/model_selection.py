@@ -17,22 +17,23 @@ preset draws them) whose edge crosses the lit sphere is made up, and the data mu
 show that it is not there. The AIC and the unknown-noise BIC are computed from the
 same fits for comparison.
 
-Answer (240 samples, 60 per model, 64x64 px, seed 0, sigma 0.01; AMD EPYC 2 cores, JAX
-0.10.2; results in ``results/model_selection/``): ``select_model`` chose the generating
-model in 240 of 240 samples (100%, each model 60/60); there are no failures to list.
-The closest call was a BIC gap of 12.8: one needless term lowered chi-squared by at most
+Answer (480 samples, 120 per model, 64x64 px, seed 0, sigma 0.01, on the bounded engine;
+AMD EPYC 2 cores, JAX 0.10.2; results in ``results/model_selection/``): ``select_model``
+chose the generating model in 480 of 480 samples (100%, each model 120/120). The
+closest call was a BIC gap of 12.5: one needless term lowered chi-squared by at most
 11.2 against a penalty of at least 16.5, while one missing term raised it by at least
-160. The same fits scored by AIC give 97.5% (6 ambient+diffuse samples get specular);
-BIC with sigma estimated from the residuals gives 100%. Over-fitting costs little here:
-fitting ambient+diffuse data with the +specular+attenuation model doubles the median
-diffuse error (0.12% to 0.24%), ambient+diffuse+specular data with +attenuation raises
-diffuse from 0.25% to 0.31% and specular from 0.57% to 0.75%; the reported standard
-errors do not show it (``ds.fit`` leaves out the directions it calls undetermined, where
-the needless parameters sit at their bound 0). At 5x the noise (sigma 0.05, same
-samples, ``results/model_selection/sigma0.05/``) it is 95.4%: all 11 failures are
-+attenuation samples taken for ambient+diffuse+specular, the true model lowering
-chi-squared by 1.7-13 where 2 more numbers cost 16.7. A selection takes 2.6 s (four
-candidates, up to 8 fits) at 64x64.
+160. The same fits scored by AIC give 97.1%; BIC with sigma estimated from the residuals
+100%. Over-fitting costs little here: fitting ambient+diffuse data with the
++specular+attenuation model raises the median diffuse error from 0.12% to 0.2%,
+ambient+diffuse+specular data with +attenuation raises diffuse from 0.2% to 0.28% and
+specular from 0.57% to 0.76%; the needless parameters end on their bound 0, and the
+reported standard errors of the shared ones, computed with those held there, do not
+show the cost. At 5x the noise (sigma 0.05, ``results/model_selection/sigma0.05/``) it
+is 462 of 480 (96.2%): all 18 failures are +attenuation samples taken for
+ambient+diffuse+specular, the true model lowering chi-squared by less than the 16.7
+that 2 more numbers cost. A selection takes 0.84 s (median 0.58 s after warm-up; 2.6 s
+before the bounded engine, whose needless terms now end on their bound in a few steps)
+at 64x64.
 
 Run: ``python experiments/model_selection.py [--n 240] [--seed 0] [--size 64]
 [--noise 0.01] [--out DIR] [--data DIR] [--quick] [--plot-only]``
