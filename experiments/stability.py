@@ -33,24 +33,22 @@ against the default bounded LM, GN and Dogleg in the base grid) and float32 agai
 float64.
 
 Answer (full run on the bounded engine, 2-core AMD EPYC shared with other jobs, JAX
-0.10.2; 203 items, 4022 fits in 9.3 min; the numbers in ``results/stability/findings.md``):
-the separable solves are the robust ones: LM (the default, bounded), GN, Dogleg and
-Adam separable succeed in 100% of the 203 grid items (starts 1.1x to 100x off on either
-side, noise up to 0.05, shininess 1 to 1e4, the light up to 170 degrees from the viewer,
-up to 10x over-exposure, 16 to 256 px), BFGS separable in 97% (the step limit at
-shininess 1e4 and 10x saturation). The shininess-scan restart now follows every solve
-whose closed-form fit the scan beats, plain ones too, which lifted the plain solves:
-GN plain 100% (77% before), Dogleg plain 100% (87%), BFGS plain 97% (89%), Adam plain
-90% (87%). The bounded LM plain is at 97% (optimistix's LM in log space had 99%): its 4
-wrong minima and 3 undetermined fits are at true shininess 1e4 and 10x saturation,
-where a bounded shininess can take steps that a logarithm would not; optimistix's LM
-(the cautious and the rtol 1e-6 variants) fixes those 4 on the same items. Multi-start
-(K = 4) fixes none of them; coarse-to-fine fixes nothing for LM, breaks 4 GN plain fits
-and fixes 3 BFGS plain ones. Noise up to sigma 0.05 breaks no float64 fit. float32 costs
-robustness: LM separable 100% -> 89% (shininess >= 1000 and the light at 170 degrees
-undetermined at float32 precision), GN plain 100% -> 9%, where most failures are
-accurate fits that hit the step limit because the tolerances (rtol 1e-10, atol 1e-12)
-are below float32's resolution.
+0.10.2; 203 items, 4022 fits; the numbers in ``results/stability/findings.md``): the
+separable solves are the robust ones: LM (the default, bounded), GN, Dogleg and Adam
+separable succeed in 100% of the 203 grid items (starts 1.1x to 100x off on either side,
+noise up to 0.05, shininess 1 to 1e4, the light up to 170 degrees from the viewer, up to
+10x over-exposure, 16 to 256 px), BFGS separable in 99% (the step limit at 10x
+saturation). The shininess-scan restart (shininess 1 to 30000, colors in closed form)
+now follows every solve whose closed-form fit the scan beats, plain ones too, which
+lifted the plain solves: GN plain 100% (77% before), Dogleg plain 100% (87%), BFGS plain
+99% (89%), Adam plain 90% (87%), the bounded LM plain 99% (optimistix's LM in log space
+had 99%: its 3 failures are undetermined fits at 10x over-exposure). Multi-start (K = 1
+and 4) and coarse-to-fine are at 100% for LM, separable and plain; coarse-to-fine breaks
+4 GN plain fits (a light at 150 degrees). Noise up to sigma 0.05 breaks no float64 fit.
+float32 costs robustness: LM separable 100% -> 89% (shininess >= 1000 and the light at
+170 degrees undetermined at float32 precision), GN plain 100% -> 9%, where most failures
+are accurate fits that hit the step limit because the tolerances (rtol 1e-10, atol
+1e-12) are below float32's resolution.
 
 Run:  ``python experiments/stability.py [--out DIR] [--seed N] [--size 64]
 [--sizes 16,32,64,128,256] [--solvers lm,gn,dogleg,bfgs,adam] [--draws N] [--quick]
