@@ -433,11 +433,23 @@ def fit_batch(
             r_c, J_c = jax.tree.map(
                 np.asarray, _jacobian_items(batch, args, jnp.asarray(out["theta"][sel], dtype))
             )
+            targets_c = [np.asarray(t) for t in args[0]]
+            sqrt_w_c = [np.asarray(w) for w in args[1]]
             for j, row in enumerate(sel):
-                item_args = jax.tree.map(lambda a, j=j: np.asarray(a[j]), args)
+                # What the report reads of an item: its targets and weights on the
+                # templates' fragments (its fixed values do not enter it).
+                item = _Problem(
+                    views=tuple(
+                        _View(v.scene, v.frags, targets_c[k][j], sqrt_w_c[k][j])
+                        for k, v in enumerate(problem.views)
+                    ),
+                    params=problem.params,
+                    linear=problem.linear,
+                    log=problem.log,
+                )
                 results.append(
                     _report(
-                        _item_problem(batch, item_args),
+                        item,
                         views,
                         params,
                         out["theta"][row],
