@@ -396,6 +396,7 @@ def fit_batch(
             tuple(tuple(jnp.asarray(v[items], dtype) for v in vals) for vals in fixed_values),
         )
 
+    floor = rounding_floor(images, quantum, dtype, _rtol(solver))
     runner = _Sharded(
         params=params,
         log=problem.log,
@@ -408,6 +409,7 @@ def fit_batch(
         round_steps=round_steps,
         use_separable=use_separable,
         scans=bool(colors),
+        floor_by_row=sum(np.sum(w > 0, axis=(1, 2)) for w in weights)[item_of] * floor**2,
     )
     u0 = to_solved(params, theta0, problem.log)
     with _precision(dtype), _CompileClock() as clock:
@@ -424,7 +426,6 @@ def fit_batch(
 
     # One report per item, as ds.fit makes it (same uncertainty, verdict and JSON).
     results: list[FitResult] = []
-    floor = rounding_floor(images, quantum, dtype, _rtol(solver))
     chunk = 32
     with _precision(dtype):
         for lo in range(0, B, chunk):
@@ -543,6 +544,9 @@ class _Sharded:
             active = active[going]
             u[active] = to_solved(self.params, theta[active], self.log)
         return theta, code, steps, valid
+
+    def floor_rss(self, rows: np.ndarray) -> np.ndarray:
+        return self.floor_by_row[rows]
 
     def separable(self, rows: np.ndarray, u: np.ndarray) -> tuple:
         return self._solve(rows, u, plain=False)

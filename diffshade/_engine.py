@@ -65,6 +65,8 @@ class Runner(Protocol):
 
     def rss(self, rows: np.ndarray, theta: np.ndarray) -> np.ndarray: ...
 
+    def floor_rss(self, rows: np.ndarray) -> np.ndarray: ...  # residuals used x floor^2
+
 
 def to_solved(params: Sequence[Param], theta: np.ndarray, log: bool) -> np.ndarray:
     """Natural values ``(B, p)`` in the solved space (logarithms of bounded parameters
@@ -119,6 +121,13 @@ def restart_helps(
     return np.where(valid, scan < end * (1 - 1e-6), ~near)
 
 
+def _above_floor(runner: Runner, rows: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """The rows whose fit at ``theta`` leaves residuals above the data's floor (twice its
+    RMS): only there can a restart find a better fit. A fit at the floor explains the
+    images to their rounding, and the scan would cost more than the solve."""
+    return rows[~(runner.rss(rows, theta) <= 4.0 * runner.floor_rss(rows))]
+
+
 def drive(runner: Runner, u0: np.ndarray, separable: bool) -> dict[str, np.ndarray]:
     """Run the phases for every row of ``u0`` (starts in the solved space). Returns
     ``theta`` (natural), ``code`` (status codes), ``steps`` and ``fell_back`` per row."""
@@ -129,13 +138,14 @@ def drive(runner: Runner, u0: np.ndarray, separable: bool) -> dict[str, np.ndarr
     if not separable:
         theta, code, steps = runner.plain(rows, u0)
         theta, code, steps = (np.array(a) for a in (theta, code, steps))
-        if shininess_index(params) is not None and runner.scans:
+        open_ = _above_floor(runner, rows, theta)
+        if shininess_index(params) is not None and runner.scans and open_.size:
             # A bounded shininess can end on 0 from a start far above the truth (the
             # specular then a constant term): restart from the scan where it fits better.
-            restart, found, scan, end = runner.scan(rows, u0, theta)
-            todo = np.flatnonzero(found & (scan < end * (1 - 1e-6)))
+            restart, found, scan, end = runner.scan(open_, u0[open_], theta[open_])
+            todo = open_[found & (scan < end * (1 - 1e-6))]
             if todo.size:
-                th2, c2, st2 = runner.plain(todo, restart[todo])
+                th2, c2, st2 = runner.plain(todo, restart[np.searchsorted(open_, todo)])
                 steps[todo] += st2
                 better = (runner.rss(todo, th2) < runner.rss(todo, theta[todo])) & (
                     np.all(np.isfinite(th2), axis=1)
@@ -145,12 +155,13 @@ def drive(runner: Runner, u0: np.ndarray, separable: bool) -> dict[str, np.ndarr
         return {"theta": theta, "code": code, "steps": steps, "fell_back": fell_back}
     theta, code, steps, valid = runner.separable(rows, u0)
     theta, code, steps, valid = (np.array(a) for a in (theta, code, steps, valid))
-    if shininess_index(params) is not None:
-        restart, found, scan, end = runner.scan(rows, u0, theta)
-        helps = found & restart_helps(params, log, restart, theta, valid, scan, end)
-        todo = np.flatnonzero(helps)
+    open_ = _above_floor(runner, rows, theta) if shininess_index(params) is not None else rows[:0]
+    if open_.size:
+        restart, found, scan, end = runner.scan(open_, u0[open_], theta[open_])
+        helps = found & restart_helps(params, log, restart, theta[open_], valid[open_], scan, end)
+        todo = open_[helps]
         if todo.size:
-            th2, c2, st2, v2 = runner.separable(todo, restart[todo])
+            th2, c2, st2, v2 = runner.separable(todo, restart[np.searchsorted(open_, todo)])
             steps[todo] += st2
             better = v2 & (~valid[todo] | (runner.rss(todo, th2) < runner.rss(todo, theta[todo])))
             keep = todo[better]
@@ -348,11 +359,16 @@ _shininess_scan = eqx.filter_jit(shininess_scan)
 class _Single:
     """The engine's runner for one item (``ds.fit``): each phase one jitted solve."""
 
-    def __init__(self, problem: _Problem, solver: Any, max_steps: int) -> None:
+    def __init__(self, problem: _Problem, solver: Any, max_steps: int, floor: float) -> None:
         self.problem, self.solver, self.max_steps = problem, solver, max_steps
         self.params, self.log = problem.params, problem.log
         self.scans = bool(problem.linear)
         self.dtype = problem.views[0].target.dtype
+        used = sum(int(np.sum(np.asarray(v.sqrt_w) > 0)) for v in problem.views)
+        self._floor_rss = used * floor**2
+
+    def floor_rss(self, rows: np.ndarray) -> np.ndarray:
+        return np.full(len(rows), self._floor_rss)
 
     def _u(self, u: np.ndarray) -> jax.Array:
         return jnp.asarray(u[0], self.dtype)
@@ -380,8 +396,11 @@ def _rows(*arrays: Any) -> tuple:
     return tuple(np.asarray(a)[None] for a in arrays)
 
 
-def _solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, separable: bool):
+def _solve(
+    problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, separable: bool, floor: float
+):
     """The engine's phases (``_engine.drive``) for one item."""
-    out = drive(_Single(problem, solver, max_steps), np.asarray(u0, np.float64)[None], separable)
+    runner = _Single(problem, solver, max_steps, floor)
+    out = drive(runner, np.asarray(u0, np.float64)[None], separable)
     theta = jnp.asarray(out["theta"][0], problem.views[0].target.dtype)
     return theta, int(out["code"][0]), int(out["steps"][0]), bool(out["fell_back"][0])

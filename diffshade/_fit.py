@@ -271,9 +271,12 @@ def fit(
     u0 = jnp.asarray(
         _unconstrained(params, jnp.asarray(initial(first, params), dtype), problem.log), dtype
     )
+    floor = rounding_floor([v.image for v in views], quantum, dtype, _rtol(solver))
     with _precision(dtype), _CompileClock() as clock:
         t0 = time.perf_counter()
-        theta, result, steps, fell_back = _solve(problem, u0, solver, max_steps, use_separable)
+        theta, result, steps, fell_back = _solve(
+            problem, u0, solver, max_steps, use_separable, floor
+        )
         seconds = time.perf_counter() - t0
     # ``seconds`` is this call's wall time of the solve, compilation included on a first
     # call (JAX's compile events overlap, so no solve time is subtracted from it);
@@ -294,7 +297,7 @@ def fit(
         use_separable,
         noise,
         quantum,
-        rounding_floor([v.image for v in views], quantum, dtype, _rtol(solver)),
+        floor,
         tolerance,
         seconds,
         compile_seconds,
