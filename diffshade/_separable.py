@@ -15,6 +15,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._params import Param, inject, split
 from ._problem import _model, _natural, _Problem
@@ -94,39 +95,30 @@ def nnls_solve(G: list[list[jax.Array]], b: list[jax.Array], tie: Any = 0.0) -> 
     """Nonnegative least squares ``min x^T G x - 2 b^T x`` over ``x >= 0`` for K <=
     :data:`NNLS_MAX_COLORS` unknowns (each an array over channels), exactly, by
     enumeration: the minimum is the unconstrained solution on its support, so it is the
-    cheapest feasible one among the 2^K supports (each solved with the rows and columns
-    outside it replaced by the identity); a larger support must be cheaper by more than
-    ``tie`` (rounding) to win over a smaller one. Traceable and vmappable; the derivative is
-    that of the chosen support's solve. More unknowns: the unconstrained solution (the
-    caller checks its sign)."""
+    cheapest feasible one among the 2^K supports. All supports are solved at once (their
+    systems stacked on a leading axis, the rows and columns outside a support replaced by
+    the identity), so the number of operations is that of one K x K solve. Each color in
+    a support costs ``tie`` (rounding): a larger support must be cheaper by more than that
+    to win. Traceable and vmappable; the derivative is that of the chosen support's
+    solve. More unknowns: the unconstrained solution (the caller checks its sign)."""
     K = len(b)
     if K > NNLS_MAX_COLORS:
         return _spd_solve(G, b)
-    best_cost = best = None
-    for mask in sorted(range(1, 2**K), key=lambda m: bin(m).count("1")):
-        on = [bool(mask >> k & 1) for k in range(K)]
-        Gs = [
-            [
-                G[i][j] if on[i] and on[j] else (jnp.ones_like(G[i][i]) if i == j else 0.0)
-                for j in range(K)
-            ]
-            for i in range(K)
-        ]
-        xs = _spd_solve(Gs, [b[k] if on[k] else jnp.zeros_like(b[k]) for k in range(K)])
-        xs = [x if on[k] else jnp.zeros_like(x) for k, x in enumerate(xs)]
-        feasible = functools.reduce(jnp.logical_and, [x >= 0 for x in xs])
-        cost = jnp.where(feasible, -sum(b[k] * xs[k] for k in range(K) if on[k]), jnp.inf)
-        if best is None:
-            best_cost, best = cost, xs
-        else:
-            # Supports in order of size: a tie (a color exactly 0 in a larger support)
-            # keeps the smaller one.
-            better = cost < best_cost - tie
-            best = [jnp.where(better, x, y) for x, y in zip(xs, best, strict=True)]
-            best_cost = jnp.where(better, cost, best_cost)
-    # x = 0 (the empty support) where no support is feasible with a lower cost than 0.
-    none = ~(best_cost < -tie)
-    return [jnp.where(none, 0.0, x) for x in best]
+    masks = np.array([[m >> k & 1 for k in range(K)] for m in range(1, 2**K)], bool)  # (S, K)
+    on = [jnp.asarray(masks[:, k]).reshape(-1, *([1] * jnp.ndim(b[k]))) for k in range(K)]
+    Gs = [
+        [jnp.where(on[i] & on[j], G[i][j], 1.0 if i == j else 0.0) for j in range(K)]
+        for i in range(K)
+    ]
+    xs = _spd_solve(Gs, [jnp.where(on[k], b[k], 0.0) for k in range(K)])  # each (S, ...)
+    xs = [jnp.where(on[k], x, 0.0) for k, x in enumerate(xs)]
+    feasible = functools.reduce(jnp.logical_and, [x >= 0 for x in xs])
+    size = jnp.asarray(masks.sum(axis=1), b[0].dtype).reshape(on[0].shape)
+    cost = jnp.where(feasible, -sum(b[k] * xs[k] for k in range(K)) + tie * size, jnp.inf)
+    # The empty support (x = 0, cost 0) first: it wins where nothing is cheaper.
+    cost = jnp.concatenate([jnp.zeros_like(cost[:1]), cost])
+    pick = jax.nn.one_hot(jnp.argmin(cost, axis=0), cost.shape[0], axis=0, dtype=cost.dtype)
+    return [jnp.sum(pick[1:] * x, axis=0) for x in xs]
 
 
 def _separable(u_nonlinear: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:
