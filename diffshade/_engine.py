@@ -241,10 +241,6 @@ def _run_solver(
     return value, sol.result, sol.stats["num_steps"]
 
 
-def _is_result(result: Any, name: str) -> jax.Array:
-    return result == getattr(optx.RESULTS, name)
-
-
 def separable_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
     """The separable solve: the nonlinear parameters by ``solver``, the colors in closed
     form. Also says whether the closed form holds at the result (colors >= 0 and the
