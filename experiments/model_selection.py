@@ -31,7 +31,7 @@ reported standard errors of the shared ones, computed with those held there, do 
 show the cost. At 5x the noise (sigma 0.05, ``results/model_selection/sigma0.05/``) it
 is 462 of 480 (96.2%): all 18 failures are +attenuation samples taken for
 ambient+diffuse+specular, the true model lowering chi-squared by less than the 16.7
-that 2 more numbers cost. A selection takes 0.84 s (median 0.58 s after warm-up; 2.6 s
+that 2 more numbers cost. A selection takes 0.63 s (median 0.40 s after warm-up; 2.6 s
 before the bounded engine, whose needless terms now end on their bound in a few steps)
 at 64x64.
 
@@ -490,9 +490,10 @@ def findings(meta: dict, out: Path | None = None) -> str:
         if parts:
             lines.append(f"  - true {t}, fitted {big}: " + "; ".join(parts))
     lines.append(
-        "  - The needless parameters go to their bound (colors and k_l, k_q to 0) and ds.fit "
-        "calls them undetermined; the standard errors it reports for the shared ones leave "
-        "those directions out and so hardly change: the cost shows only against the truth."
+        "  - The needless parameters end on their bound (colors and k_l, k_q at 0: ds.fit "
+        "lists them in at_bound, with no standard error); the standard errors it reports for "
+        "the shared ones hold those at the bound and so hardly change: the cost shows only "
+        "against the truth."
     )
     tm = meta["timing_s"]
     lines.append(

@@ -33,7 +33,7 @@ against the default bounded LM, GN and Dogleg in the base grid) and float32 agai
 float64.
 
 Answer (full run on the bounded engine, 2-core AMD EPYC shared with other jobs, JAX
-0.10.2; 203 items, 4022 fits; the numbers in ``results/stability/findings.md``): the
+0.10.2; 203 items, 4022 fits in 11.9 min; the numbers in ``results/stability/findings.md``): the
 separable solves are the robust ones: LM (the default, bounded), GN, Dogleg and Adam
 separable succeed in 100% of the 203 grid items (starts 1.1x to 100x off on either side,
 noise up to 0.05, shininess 1 to 1e4, the light up to 170 degrees from the viewer, up to
@@ -41,7 +41,7 @@ noise up to 0.05, shininess 1 to 1e4, the light up to 170 degrees from the viewe
 saturation). The shininess-scan restart (shininess 1 to 30000, colors in closed form)
 now follows every solve whose closed-form fit the scan beats, plain ones too, which
 lifted the plain solves: GN plain 100% (77% before), Dogleg plain 100% (87%), BFGS plain
-99% (89%), Adam plain 90% (87%), the bounded LM plain 99% (optimistix's LM in log space
+99% (89%), Adam plain 89% (87%), the bounded LM plain 99% (optimistix's LM in log space
 had 99%: its 3 failures are undetermined fits at 10x over-exposure). Multi-start (K = 1
 and 4) and coarse-to-fine are at 100% for LM, separable and plain; coarse-to-fine breaks
 4 GN plain fits (a light at 150 degrees). Noise up to sigma 0.05 breaks no float64 fit.
