@@ -415,8 +415,9 @@ def fit_batch(
     with _precision(dtype), _CompileClock() as clock:
         t0 = time.perf_counter()
         out = drive(runner, u0, use_separable)
-        # Best start per item: the lowest residual, a successful one if any.
-        rss = runner.rss(np.arange(len(theta0)), out["theta"])
+        # Best start per item: the lowest residual, a successful one if any (with one
+        # start per item there is nothing to choose).
+        rss = runner.rss(np.arange(len(theta0)), out["theta"]) if starts > 1 else np.zeros(B)
         seconds = time.perf_counter() - t0
     compile_seconds = clock.seconds
     ok_status = out["code"] == SUCCESSFUL
