@@ -128,6 +128,30 @@ def _above_floor(runner: Runner, rows: np.ndarray, theta: np.ndarray) -> np.ndar
     return rows[~(runner.rss(rows, theta) <= 4.0 * runner.floor_rss(rows))]
 
 
+def _scan_restart(runner: Runner, solve: Any, u0: np.ndarray, out: tuple) -> None:
+    """The shininess-scan restart, after a separable or a plain ``solve`` alike (``solve``
+    returns theta, code, steps and validity for rows): for the rows above the floor where
+    :func:`restart_helps`, solve again from the scan's start and keep the new result where
+    it is valid and fits better (or the old one was not valid). Updates ``out`` (theta,
+    code, steps, valid) in place."""
+    theta, code, steps, valid = out
+    if shininess_index(runner.params) is None or not runner.scans:
+        return
+    open_ = _above_floor(runner, np.arange(len(u0)), theta)
+    if not open_.size:
+        return
+    restart, found, scan, end = runner.scan(open_, u0[open_], theta[open_])
+    helps = restart_helps(runner.params, runner.log, restart, theta[open_], valid[open_], scan, end)
+    todo = open_[found & helps]
+    if not todo.size:
+        return
+    th2, c2, st2, v2 = solve(todo, restart[np.searchsorted(open_, todo)])
+    steps[todo] += st2
+    better = v2 & (~valid[todo] | (runner.rss(todo, th2) < runner.rss(todo, theta[todo])))
+    keep = todo[better]
+    theta[keep], code[keep], valid[keep] = th2[better], c2[better], True
+
+
 def drive(runner: Runner, u0: np.ndarray, separable: bool) -> dict[str, np.ndarray]:
     """Run the phases for every row of ``u0`` (starts in the solved space). Returns
     ``theta`` (natural), ``code`` (status codes), ``steps`` and ``fell_back`` per row."""
@@ -136,36 +160,19 @@ def drive(runner: Runner, u0: np.ndarray, separable: bool) -> dict[str, np.ndarr
     params, log = runner.params, runner.log
     fell_back = np.zeros(B, bool)
     if not separable:
-        theta, code, steps = runner.plain(rows, u0)
-        theta, code, steps = (np.array(a) for a in (theta, code, steps))
-        open_ = _above_floor(runner, rows, theta)
-        if shininess_index(params) is not None and runner.scans and open_.size:
-            # A bounded shininess can end on 0 from a start far above the truth (the
-            # specular then a constant term): restart from the scan where it fits better.
-            restart, found, scan, end = runner.scan(open_, u0[open_], theta[open_])
-            todo = open_[found & (scan < end * (1 - 1e-6))]
-            if todo.size:
-                th2, c2, st2 = runner.plain(todo, restart[np.searchsorted(open_, todo)])
-                steps[todo] += st2
-                better = (runner.rss(todo, th2) < runner.rss(todo, theta[todo])) & (
-                    np.all(np.isfinite(th2), axis=1)
-                )
-                keep = todo[better]
-                theta[keep], code[keep] = th2[better], c2[better]
+        # A bounded shininess can end on 0 from a start far above the truth (the specular
+        # then a constant term): the scan restart rescues plain solves too.
+        def plain(rows: np.ndarray, u: np.ndarray) -> tuple:
+            th, c, st = (np.array(a) for a in runner.plain(rows, u))
+            return th, c, st, np.all(np.isfinite(th), axis=1)
+
+        out = plain(rows, u0)
+        _scan_restart(runner, plain, u0, out)
+        theta, code, steps, _ = out
         return {"theta": theta, "code": code, "steps": steps, "fell_back": fell_back}
-    theta, code, steps, valid = runner.separable(rows, u0)
-    theta, code, steps, valid = (np.array(a) for a in (theta, code, steps, valid))
-    open_ = _above_floor(runner, rows, theta) if shininess_index(params) is not None else rows[:0]
-    if open_.size:
-        restart, found, scan, end = runner.scan(open_, u0[open_], theta[open_])
-        helps = found & restart_helps(params, log, restart, theta[open_], valid[open_], scan, end)
-        todo = open_[helps]
-        if todo.size:
-            th2, c2, st2, v2 = runner.separable(todo, restart[np.searchsorted(open_, todo)])
-            steps[todo] += st2
-            better = v2 & (~valid[todo] | (runner.rss(todo, th2) < runner.rss(todo, theta[todo])))
-            keep = todo[better]
-            theta[keep], code[keep], valid[keep] = th2[better], c2[better], True
+    out = tuple(np.array(a) for a in runner.separable(rows, u0))
+    _scan_restart(runner, runner.separable, u0, out)
+    theta, code, steps, valid = out
     bad = np.flatnonzero(~valid)
     if bad.size:
         fell_back[bad] = True
@@ -297,14 +304,10 @@ def _rss(theta: jax.Array, problem: _Problem) -> float:
     return float(_rss_jit(theta, problem))
 
 
-def _shininess_at(problem: _Problem) -> int | None:
-    return shininess_index(problem.params)
-
-
 def _scan_starts(problem: _Problem, u0: jax.Array) -> jax.Array | None:
     """``u0`` once per shininess of :data:`SHININESS_SCAN`, or None if the shininess is not
     free or there are no colors to solve in closed form."""
-    at = _shininess_at(problem)
+    at = shininess_index(problem.params)
     if at is None or not problem.linear:
         return None
     grid = jnp.asarray(SHININESS_SCAN, u0.dtype)
