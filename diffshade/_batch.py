@@ -40,8 +40,8 @@ from ._engine import (
 )
 from ._fit import View, _CompileClock, _prepare, closed_form_colors, default_solver
 from ._params import BOUNDARY_OFFSET, Param, initial, param, put, resolve
-from ._problem import _natural, _Problem, _residuals, _sum_of_squares, _View, jacobian
-from ._report import FitResult, _report, _rtol, rounding_floor
+from ._problem import _natural, _Problem, _residuals, _sum_of_squares, _View
+from ._report import _rtol, _target_eps, report, rounding_floor, summarize
 from ._scene import Scene
 from ._solver import BoundedLevenbergMarquardt
 from ._status import codes as status_code
@@ -76,6 +76,13 @@ class BatchResult:
 
     def __getitem__(self, i: int) -> dict:
         return self.items[i]
+
+
+# The first round's step budget. Well-posed items take 4-7 steps (bench_batch: median 5,
+# 90th percentile 7); a vmapped round lasts as long as its slowest item, so a budget of
+# 6 lets most finish without holding the rest for long. Measured there, alternating in
+# one process: 1.32 s per 1000 fits with 6, 1.35 with 7, 1.46 with 8, 1.60 with 5.
+ROUND_STEPS = 6
 
 
 def _put_values(scene: Scene, names: Sequence[Param], values: Sequence[jax.Array]) -> Scene:
@@ -164,9 +171,9 @@ def _rss_items(batch, arrays, theta):
 
 
 @eqx.filter_jit
-def _jacobian_items(batch, arrays, theta):
-    """Per item: residuals and Jacobian at the optimum (natural parameters)."""
-    return jax.vmap(lambda a, th: jacobian(th, _item_problem(batch, a)))(arrays, theta)
+def _summarize_items(batch, arrays, theta):
+    """Per item: the report's reductions at the optimum (``_report.summarize``)."""
+    return jax.vmap(lambda a, th: summarize(th, _item_problem(batch, a)))(arrays, theta)
 
 
 START_RANGES = {
@@ -265,7 +272,7 @@ def fit_batch(
     separable: bool | str = "auto",
     exclude_saturated: bool = True,
     max_steps: int = 256,
-    round_steps: int = 8,
+    round_steps: int = ROUND_STEPS,
     tolerance: float = 0.1,
     dtype: Any = None,
 ) -> BatchResult:
@@ -286,11 +293,9 @@ def fit_batch(
       successful one if any).
     - ``mesh``: a ``jax.sharding.Mesh`` whose first axis the batch is sharded over
       (default: all devices; ``None`` and one device: unsharded).
-
     - ``round_steps``: the step budget of the first round; the items still going after
-      it continue, compacted, in a second round (see the module docstring). Most fits
-      of a well-posed item take 5-8 steps: with 8, few items hold the first round longer
-      than needed and few are left for the second.
+      it continue, compacted, in a second round (see the module docstring and
+      :data:`ROUND_STEPS`).
     """
     views = [
         v if isinstance(v, View) else View(*v)
@@ -425,52 +430,40 @@ def fit_batch(
     best = np.argmin(score.reshape(starts, B), axis=0)
     rows = best * B + np.arange(B)
 
-    # One report per item, as ds.fit makes it (same uncertainty, verdict and JSON).
-    results: list[FitResult] = []
-    chunk = 32
+    # The optimum's reductions per item (one vmapped program, in chunks that bound the
+    # Jacobians held at once), then one report for all items, by ds.fit's code.
+    chunk = 256
+    parts = []
     with _precision(dtype):
         for lo in range(0, B, chunk):
             sel = rows[lo : lo + chunk]
-            args = arrays_for(sel)
-            r_c, J_c = jax.tree.map(
-                np.asarray, _jacobian_items(batch, args, jnp.asarray(out["theta"][sel], dtype))
+            size = _bucket(len(sel), 1)
+            padded = sel[np.concatenate([np.arange(len(sel)), np.zeros(size - len(sel), int)])]
+            got = _summarize_items(
+                batch, arrays_for(padded), jnp.asarray(out["theta"][padded], dtype)
             )
-            targets_c = [np.asarray(t) for t in args[0]]
-            sqrt_w_c = [np.asarray(w) for w in args[1]]
-            for j, row in enumerate(sel):
-                # What the report reads of an item: its targets and weights on the
-                # templates' fragments (its fixed values do not enter it).
-                item = _Problem(
-                    views=tuple(
-                        _View(v.scene, v.frags, targets_c[k][j], sqrt_w_c[k][j])
-                        for k, v in enumerate(problem.views)
-                    ),
-                    params=problem.params,
-                    linear=problem.linear,
-                    log=problem.log,
-                )
-                results.append(
-                    _report(
-                        item,
-                        views,
-                        params,
-                        out["theta"][row],
-                        int(out["code"][row]),
-                        int(out["steps"][row]),
-                        r_c[j],
-                        J_c[j],
-                        bool(out["fell_back"][row]),
-                        use_separable,
-                        noise,
-                        quantum,
-                        floor,
-                        tolerance,
-                        seconds / B,
-                        compile_seconds / B,
-                        scenes=False,
-                        start=theta0[row],
-                    )
-                )
+            m = len(sel)
+            parts.append(jax.tree.map(lambda a, m=m: np.asarray(a)[:m], got))
+    summary = jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+    results = report(
+        summary,
+        out["theta"][rows],
+        out["code"][rows],
+        out["steps"][rows],
+        out["fell_back"][rows],
+        theta0[rows],
+        views=views,
+        params=params,
+        separable=use_separable,
+        noise=noise,
+        quantum=quantum,
+        floor=floor,
+        tolerance=tolerance,
+        target_eps=_target_eps(problem),
+        seconds=seconds / B,
+        compile_seconds=compile_seconds / B,
+        scenes=False,
+    )
     items = []
     for i, res in enumerate(results):
         item = res.to_json()

@@ -37,7 +37,6 @@ from ._problem import (
     _residuals,
     _sum_of_squares,
     _unconstrained,
-    jacobian,
 )
 from ._separable import _assemble, _separable
 from ._solver import BoundedLevenbergMarquardt
@@ -282,9 +281,6 @@ _solve_separable = eqx.filter_jit(separable_solve)
 
 
 _solve_plain = eqx.filter_jit(plain_solve)
-
-
-_jacobian = eqx.filter_jit(jacobian)
 
 
 def _precision(dtype: Any) -> Any:

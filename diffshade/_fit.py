@@ -41,7 +41,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from ._engine import _jacobian, _precision, _solve
+from ._engine import _precision, _solve
 from ._params import (
     Param,
     bilinear_pairs,
@@ -51,7 +51,7 @@ from ._params import (
 )
 from ._problem import View, _Problem, _unconstrained, _View
 from ._render import fragments as compute_fragments
-from ._report import FitResult, _report, _rtol, rounding_floor
+from ._report import FitResult, _rtol, _summarize, _target_eps, report, rounding_floor
 from ._scene import Scene, cast
 from ._solver import BoundedLevenbergMarquardt
 from ._status import names as _status_names
@@ -283,25 +283,25 @@ def fit(
     # ``compile_seconds`` adds up those events. ``fit_batch`` reports the same way.
     compile_seconds = clock.seconds
     with _precision(dtype):
-        r, J = _jacobian(theta, problem)
-    return _report(
-        problem,
-        views,
-        params,
-        theta,
-        result,
-        int(steps),
-        np.asarray(r),
-        np.asarray(J),
-        bool(fell_back),
-        use_separable,
-        noise,
-        quantum,
-        floor,
-        tolerance,
-        seconds,
-        compile_seconds,
-    )
+        summary = jax.tree.map(lambda a: np.asarray(a)[None], _summarize(theta, problem))
+    return report(
+        summary,
+        np.asarray(theta)[None],
+        np.array([result]),
+        np.array([int(steps)]),
+        np.array([bool(fell_back)]),
+        initial(first, params)[None],
+        views=views,
+        params=params,
+        separable=use_separable,
+        noise=noise,
+        quantum=quantum,
+        floor=floor,
+        tolerance=tolerance,
+        target_eps=_target_eps(problem),
+        seconds=seconds,
+        compile_seconds=compile_seconds,
+    )[0]
 
 
 class _CompileClock:

@@ -2,8 +2,9 @@
 parameters on their bounds, and the verdict on misfit (``_verdict``).
 
 :class:`FitResult` is one item's result, for ``ds.fit`` and for each item of
-``ds.fit_batch`` alike; :func:`_report` builds it from the residuals and Jacobian at the
-optimum.
+``ds.fit_batch`` alike. :func:`summarize` reduces the residuals and Jacobian at the
+optimum in JAX (vmapped over a batch's items); :func:`report` builds the results from
+those reductions, for a single fit and a batch with the same code.
 """
 
 from __future__ import annotations
@@ -11,18 +12,19 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._params import Param, initial, inject, lower_bound, split
-from ._problem import View, _Problem
+from ._params import Param, inject, lower_bound, split
+from ._problem import View, _Problem, jacobian
 from ._scene import Scene, cast
 from ._status import status_name
+from ._verdict import moran_from_sums, moran_sums, neighbours, verdict
 from ._verdict import sentence as verdict_sentence
-from ._verdict import verdict
 
 
 @dataclasses.dataclass
@@ -136,74 +138,113 @@ def by_name(params: Sequence[Param], flat: Any) -> dict[str, Any]:
     }
 
 
+class Summary(NamedTuple):
+    """What the report reads of an optimum, reduced in JAX (one program, vmapped over
+    the items of a batch): the samples used, the residual sum of squares, whether the
+    residuals and Jacobian are finite where used, the ``(p, p)`` triangular factor of
+    the Jacobian's QR (natural parameters; it has the Jacobian's singular values and
+    right singular vectors) and Moran's sums (``_verdict.moran_sums``, added over views)."""
+
+    n: jax.Array
+    rss: jax.Array
+    finite: jax.Array
+    R: jax.Array
+    moran: jax.Array
+
+
+def summarize(theta: jax.Array, problem: _Problem) -> Summary:
+    """The :class:`Summary` of ``problem`` at ``theta`` (traceable)."""
+    r, J = jacobian(theta, problem)
+    used = jnp.concatenate([(v.sqrt_w > 0).reshape(-1) for v in problem.views])
+    rows_finite = jnp.isfinite(r) & jnp.all(jnp.isfinite(J), axis=1)
+    finite = jnp.all(rows_finite | ~used) & jnp.all(jnp.isfinite(theta))
+    ok = used & rows_finite
+    r = jnp.where(ok, r, 0)
+    J = jnp.where(ok[:, None], J, 0)
+    n_rows, p = J.shape
+    if n_rows < p:
+        J = jnp.concatenate([J, jnp.zeros((p - n_rows, p), J.dtype)])
+    R = jnp.linalg.qr(J, mode="r")
+    count = jnp.sum(ok)
+    mean = jnp.sum(r) / jnp.maximum(count, 1)
+    sums = jnp.zeros(5, r.dtype)
+    k = 0
+    for v in problem.views:
+        rows, c = v.target.shape
+        z = jnp.where(ok[k : k + rows * c], r[k : k + rows * c] - mean, 0).reshape(rows, c)
+        on = ok[k : k + rows * c].reshape(rows, c)
+        k += rows * c
+        nb = neighbours(v.frags.pixels, v.scene.viewport.height, v.scene.viewport.width)
+        sums = sums + moran_sums(z, on, nb)
+    return Summary(count, jnp.sum(r * r), finite, R, sums)
+
+
+_summarize = eqx.filter_jit(summarize)
+
+
+def _target_eps(problem: _Problem) -> float:
+    return float(np.finfo(np.asarray(problem.views[0].target).dtype).eps)
+
+
 def uncertainty(
-    params: Sequence[Param],
+    owners: Sequence[str],
     s: np.ndarray,
     Vt: np.ndarray,
     scale: np.ndarray,
-    sigma: float,
-    sigma_id: float,
+    sigma: np.ndarray,
+    sigma_id: np.ndarray,
     tolerance: float,
     target_eps: float,
 ) -> dict:
-    """Standard errors, correlations and undetermined groups from the singular values
-    ``s`` and right singular vectors ``Vt`` of the Jacobian with columns scaled by
-    ``scale`` (the parameters' sizes). A direction is undetermined when it is
-    numerically singular, or when ``sigma_id / s > tolerance`` (its relative standard
-    error exceeds the tolerance at the identification noise level); its parameters get
-    an infinite standard error."""
-    p = len(s)
-    smax = float(s[0]) if p else 0.0
+    """Standard errors, correlations and undetermined groups of G items at once, from
+    the singular values ``s`` ``(G, k)`` and right singular vectors ``Vt`` ``(G, k, k)``
+    of each item's Jacobian with columns scaled by ``scale`` ``(G, k)`` (the parameters'
+    sizes); ``owners`` names the parameter of each of the k columns. A direction is
+    undetermined when it is numerically singular, or when ``sigma_id / s > tolerance``
+    (its relative standard error exceeds the tolerance at the identification noise
+    level); its parameters get an infinite standard error."""
+    G, k = s.shape
+    smax = s[:, :1] if k else np.zeros((G, 1))
     eps = np.finfo(np.float64).eps
-    singular = s <= smax * max(1e3 * eps, 10 * target_eps) if smax > 0 else np.ones(p, bool)
-    uncertain = sigma_id / np.maximum(s, 1e-300) > tolerance
+    singular = (s <= smax * max(1e3 * eps, 10 * target_eps)) | (smax <= 0)
+    uncertain = sigma_id[:, None] / np.maximum(s, 1e-300) > tolerance
     bad = singular | uncertain
-    inv = np.zeros(p)
-    inv[~bad] = 1 / s[~bad] ** 2
+    inv = np.divide(1.0, s * s, out=np.zeros_like(s), where=~bad & (s > 0))
     with np.errstate(over="ignore", invalid="ignore"):  # a fit that ran off to huge values
-        cov = ((Vt.T * inv) @ Vt) * np.outer(scale, scale) * sigma**2
+        cov = np.einsum("gki,gk,gkj->gij", Vt, inv, Vt)
+        cov = cov * (scale[:, :, None] * scale[:, None, :]) * (sigma**2)[:, None, None]
     cov[~np.isfinite(cov)] = np.inf
-    err = np.sqrt(np.maximum(np.diag(cov), 0))
-    owners = [q.name for q in params for _ in q.components]
-    groups: list[set[str]] = []
-    for k in np.flatnonzero(bad):
-        v = np.abs(Vt[k])
-        picked = np.flatnonzero(v >= 0.2 * v.max())
-        err[picked] = np.inf
-        members = {owners[j] for j in picked}
-        for g in [g for g in groups if g & members]:
-            members |= g
-            groups.remove(g)
-        groups.append(members)
-    order = {q.name: i for i, q in enumerate(params)}
-    d = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    err = np.sqrt(np.maximum(np.einsum("gii->gi", cov), 0))
+    order = {name: i for i, name in enumerate(dict.fromkeys(owners))}
+    undetermined: list[list[list[str]]] = []
+    for g in range(G):
+        groups: list[set[str]] = []
+        for d in np.flatnonzero(bad[g]):
+            v = np.abs(Vt[g, d])
+            picked = np.flatnonzero(v >= 0.2 * v.max())
+            err[g, picked] = np.inf
+            members = {owners[j] for j in picked}
+            for other in [o for o in groups if o & members]:
+                members |= other
+                groups.remove(other)
+            groups.append(members)
+        undetermined.append([sorted(m, key=order.__getitem__) for m in groups])
+    d = np.sqrt(np.maximum(np.einsum("gii->gi", cov), 1e-300))
     with np.errstate(over="ignore", invalid="ignore"):  # inf / inf where undetermined
-        corr = cov / np.outer(d, d)
+        corr = cov / (d[:, :, None] * d[:, None, :])
     corr[~np.isfinite(corr)] = 0.0
-    np.fill_diagonal(corr, 1.0)
+    corr[:, np.arange(k), np.arange(k)] = 1.0
+    rank = np.sum(~singular, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cond = np.where(s[:, -1] > 0, smax[:, 0] / s[:, -1], np.inf) if k else np.full(G, np.inf)
     return {
         "errors": err,
         "covariance": cov,
         "correlation": corr,
-        "undetermined": [sorted(g, key=order.__getitem__) for g in groups],
-        "rank": int(np.sum(~singular)),
-        "condition_number": float(smax / s[-1]) if p and s[-1] > 0 else float("inf"),
+        "undetermined": undetermined,
+        "rank": rank,
+        "condition_number": cond,
     }
-
-
-def _residual_images(problem: _Problem, r: np.ndarray) -> list[np.ndarray]:
-    """The weighted residuals as images ``(H, W, C)`` per view, NaN where unused."""
-    out, k = [], 0
-    for v in problem.views:
-        n, c = np.shape(v.target)
-        rv = r[k : k + n * c].reshape(n, c).copy()
-        k += n * c
-        rv[np.asarray(v.sqrt_w) <= 0] = np.nan
-        h, w = v.scene.viewport.height, v.scene.viewport.width
-        image = np.full((h * w, c), np.nan)
-        image[np.asarray(v.frags.pixels)] = rv
-        out.append(image.reshape(h, w, c))
-    return out
 
 
 RENDER_ROUNDING = 256
@@ -230,159 +271,171 @@ def _rtol(solver: Any) -> float:
     return float(rtol) if isinstance(rtol, int | float) else 0.0
 
 
-def at_bound(params: Sequence[Param], theta: np.ndarray) -> tuple[np.ndarray, list[str]]:
-    """Which fitted numbers sit exactly on their lower bound (0), and the names of the
-    parameters all of whose numbers do."""
+def at_bound(params: Sequence[Param], theta: np.ndarray) -> tuple[np.ndarray, list[list[str]]]:
+    """Which fitted numbers sit exactly on their lower bound (0), ``(B, p)`` for values
+    ``theta`` ``(B, p)``, and per item the names of the parameters all of whose numbers
+    do."""
     lower = np.array([lower_bound(q) for q in params for _ in range(q.size)])
     on = theta <= lower
-    names = [q.name for q, part in zip(params, split(params, on), strict=True) if np.all(part)]
+    starts = np.cumsum([0] + [q.size for q in params[:-1]])
+    whole = np.logical_and.reduceat(on, starts, axis=1)
+    names = [[params[j].name for j in np.flatnonzero(row)] for row in whole]
     return on, names
 
 
-def _report(
-    problem: _Problem,
+def report(
+    summary: Summary,
+    theta: np.ndarray,
+    codes: np.ndarray,
+    steps: np.ndarray,
+    fell_back: np.ndarray,
+    start: np.ndarray,
+    *,
     views: list[View],
     params: tuple[Param, ...],
-    theta: jax.Array,
-    result: Any,
-    steps: int,
-    r: np.ndarray,
-    J: np.ndarray,
-    fell_back: bool,
     separable: bool,
     noise: float | None,
     quantum: float,
     floor: float,
     tolerance: float,
+    target_eps: float,
     seconds: float,
     compile_seconds: float,
     scenes: bool = True,
-    start: np.ndarray | None = None,
-) -> FitResult:
-    """The result of one item's fit. ``r`` and ``J``: residuals and Jacobian (natural
-    parameters) at ``theta``; ``scenes``: also build the fitted scenes (a batch item
-    goes without: its ``scene`` is the first view's template, ``scenes`` empty);
-    ``start``: the values reported where the solve gives none (not finite, or no pixel
-    carries information), by default the first view's."""
+) -> list[FitResult]:
+    """The results of B items' fits, the same code for ``ds.fit`` (B = 1) and each item
+    of ``ds.fit_batch``. ``summary``: each item's :class:`Summary` at its ``theta``
+    (NumPy, leading axis B); ``codes``, ``steps``, ``fell_back``: the solve's; ``start``:
+    the values reported where the solve gives none (not finite, or no pixel carries
+    information); ``scenes``: also build the fitted scenes (a batch item goes without:
+    its ``scene`` is the first view's template, ``scenes`` empty)."""
     theta = np.asarray(theta, dtype=np.float64)
-    start = np.asarray(
-        initial(views[0].scene, params) if start is None else start, dtype=np.float64
-    )
-    used = np.concatenate([np.asarray(v.sqrt_w).reshape(-1) > 0 for v in problem.views])
-    images = _residual_images(problem, r)
-    r, J = r[used], J[used]
-    n, p = J.shape
-    status = status_name(result)
-    finite = bool(np.all(np.isfinite(theta)) and np.all(np.isfinite(J)) and np.all(np.isfinite(r)))
-    if not finite:  # never hand back NaN: report the start instead
-        theta = start
-        J = np.nan_to_num(J)
-        r = np.nan_to_num(r)
-        status = "nonfinite" if status == "successful" else status
-    if n == 0:
-        status = "no_information"
-        theta = start
-    rss = float(r @ r)
-    rms = math.sqrt(rss / n) if n else float("nan")
+    start = np.asarray(start, dtype=np.float64)
+    B, p = theta.shape
+    n = np.asarray(summary.n).astype(np.int64)
+    rss = np.asarray(summary.rss, dtype=np.float64)
+    finite = np.asarray(summary.finite, bool) & np.all(np.isfinite(theta), axis=1)
+    status = [status_name(int(c)) for c in codes]
+    for i in np.flatnonzero(~finite):  # never hand back NaN: report the start instead
+        status[i] = "nonfinite" if status[i] == "successful" else status[i]
+    for i in np.flatnonzero(n == 0):
+        status[i] = "no_information"
+    theta = np.where((finite & (n > 0))[:, None], theta, start)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms = np.where(n > 0, np.sqrt(rss / np.maximum(n, 1)), np.nan)
     # Numbers on their bound are fixed there: the rest is fitted (and uncertain) given them.
     bound, bound_names = at_bound(params, theta)
-    if n == 0:
-        bound, bound_names = np.zeros(p, bool), []
+    bound[n == 0] = False
+    bound_names = [[] if n[i] == 0 else names for i, names in enumerate(bound_names)]
     inner = ~bound
-    dof = max(n - int(np.sum(inner)), 1)
+    dof = np.maximum(n - np.sum(inner, axis=1), 1)
     if noise is not None:
-        sigma, source = float(noise), "given"
+        sigma, source = np.full(B, float(noise)), "given"
     else:
-        sigma, source = math.sqrt(rss / dof) if n else 0.0, "residuals"
-    sigma_id = max(sigma, quantum)  # for identifiability: never below the quantization
+        sigma, source = np.where(n > 0, np.sqrt(rss / dof), 0.0), "residuals"
+    sigma_id = np.maximum(sigma, quantum)  # for identifiability: never below the quantization
     scale = np.maximum(np.abs(theta), 1e-3)
-    Js = (J * scale)[:, inner]
-    inner_params = _sub_params(params, inner)
-    if n == 0 or not np.any(Js):
-        s = np.zeros(Js.shape[1])
-        Vt = np.eye(Js.shape[1])
-    else:
-        # The singular values and vectors of Js from those of its p x p QR factor.
-        _, s, Vt = np.linalg.svd(np.linalg.qr(Js, mode="r"), full_matrices=False)
-    target_eps = float(np.finfo(np.asarray(problem.views[0].target).dtype).eps)
-    u = uncertainty(inner_params, s, Vt, scale[inner], sigma, sigma_id, tolerance, target_eps)
-    err = np.full(p, np.inf)
-    err[inner] = u["errors"]
-    cov = np.zeros((p, p))
-    cov[np.ix_(inner, inner)] = u["covariance"]
-    corr = np.eye(p)
-    corr[np.ix_(inner, inner)] = u["correlation"]
-    undetermined = [[n_.split("#", 1)[0] for n_ in g] for g in u["undetermined"]]
-    undetermined = [list(dict.fromkeys(g)) for g in undetermined]
-    rank, cond = u["rank"], u["condition_number"]
-    misfit, quality = verdict(rss, n, n - rank, sigma if noise is not None else None, floor, images)
+    Rs = np.asarray(summary.R, dtype=np.float64) * scale[:, None, :]
+    owners_all = [q.name for q in params for _ in q.components]
+    err = np.full((B, p), np.inf)
+    cov = np.zeros((B, p, p))
+    corr = np.repeat(np.eye(p)[None], B, axis=0)
+    s_all: list[np.ndarray] = [np.zeros(0)] * B
+    undetermined: list[list[list[str]]] = [[] for _ in range(B)]
+    rank = np.zeros(B, np.int64)
+    cond = np.full(B, np.inf)
+    # The items that hold the same numbers on their bounds share one batched SVD.
+    patterns, group_of = np.unique(inner, axis=0, return_inverse=True)
+    for g, keep in enumerate(patterns):
+        idx = np.flatnonzero(group_of.reshape(-1) == g)
+        cols = np.flatnonzero(keep)
+        k = len(cols)
+        sub = Rs[idx][:, :, cols]
+        if k:
+            # The singular values and vectors of the scaled Jacobian from its R factor.
+            _, s, Vt = np.linalg.svd(sub, full_matrices=False)
+        else:
+            s, Vt = np.zeros((len(idx), 0)), np.zeros((len(idx), 0, 0))
+        empty = (n[idx] == 0) | ~np.any(sub != 0, axis=(1, 2))
+        s[empty] = 0.0
+        Vt[empty] = np.eye(k)
+        owners = [owners_all[j] for j in cols]
+        u = uncertainty(
+            owners, s, Vt, scale[idx][:, cols], sigma[idx], sigma_id[idx], tolerance, target_eps
+        )
+        err[np.ix_(idx, cols)] = u["errors"]
+        cov[np.ix_(idx, cols, cols)] = u["covariance"]
+        corr[np.ix_(idx, cols, cols)] = u["correlation"]
+        rank[idx] = u["rank"]
+        cond[idx] = u["condition_number"]
+        for j, i in enumerate(idx):
+            s_all[i] = s[j]
+            undetermined[i] = u["undetermined"][j]
     comp_names = [c for q in params for c in q.components]
-    report = []
-    if n == 0:
-        report.append(
-            "no pixel carries information: every covered pixel is saturated, "
-            "masked or not finite in the targets; the values are the start"
+    method = "separable" if separable else "plain"
+    results = []
+    for i in range(B):
+        correlation = moran_from_sums(summary.moran[i])
+        misfit, quality = verdict(
+            float(rss[i]),
+            int(n[i]),
+            int(n[i] - rank[i]),
+            float(sigma[i]) if noise is not None else None,
+            floor,
+            correlation,
         )
-    if misfit:
-        report.append(verdict_sentence(quality, noise is not None))
-    report += [f"{name} is 0 at its bound: {_absent(name)}" for name in bound_names]
-    report += [_explain(g, len(views), bound_names) for g in undetermined]
-    if fell_back:
-        report.append(
-            "the closed-form colors did not hold here (the clamp is active on pixels used), "
-            "so the plain solve over all parameters finished"
+        lines = []
+        if n[i] == 0:
+            lines.append(
+                "no pixel carries information: every covered pixel is saturated, "
+                "masked or not finite in the targets; the values are the start"
+            )
+        if misfit:
+            lines.append(verdict_sentence(quality, noise is not None))
+        lines += [f"{name} is 0 at its bound: {_absent(name)}" for name in bound_names[i]]
+        lines += [_explain(g, len(views), bound_names[i]) for g in undetermined[i]]
+        if fell_back[i]:
+            lines.append(
+                "the closed-form colors did not hold here (the clamp is active on pixels "
+                "used), so the plain solve over all parameters finished"
+            )
+        th = theta[i]
+        fitted = [
+            inject(cast(v.scene, jnp.asarray(th).dtype), params, jnp.asarray(th))
+            for v in (views if scenes else [])
+        ]
+        results.append(
+            FitResult(
+                scene=fitted[0] if fitted else views[0].scene,
+                scenes=fitted,
+                params=by_name(params, th),
+                stderr=by_name(params, err[i]),
+                components=comp_names,
+                values=th,
+                errors=err[i],
+                covariance=cov[i],
+                correlation=corr[i],
+                status=status[i],
+                converged=status[i] == "successful",
+                steps=int(steps[i]),
+                rms=float(rms[i]),
+                residuals=int(n[i]),
+                noise=float(sigma[i]),
+                noise_source=source,
+                rank=int(rank[i]),
+                condition_number=float(cond[i]),
+                singular_values=s_all[i],
+                undetermined=undetermined[i],
+                at_bound=bound_names[i],
+                misfit=misfit,
+                fit_quality=quality,
+                report=lines,
+                method="separable, then plain" if separable and fell_back[i] else method,
+                seconds=seconds,
+                compile_seconds=compile_seconds,
+            )
         )
-    fitted = [
-        inject(cast(v.scene, jnp.asarray(theta).dtype), params, jnp.asarray(theta))
-        for v in (views if scenes else [])
-    ]
-    values, errors = by_name(params, theta), by_name(params, err)
-    method = "separable" if separable and not fell_back else "plain"
-    if separable and fell_back:
-        method = "separable, then plain"
-    return FitResult(
-        scene=fitted[0] if fitted else views[0].scene,
-        scenes=fitted,
-        params=values,
-        stderr=errors,
-        components=comp_names,
-        values=theta,
-        errors=err,
-        covariance=cov,
-        correlation=corr,
-        status=status,
-        converged=status == "successful",
-        steps=steps,
-        rms=rms,
-        residuals=n,
-        noise=sigma,
-        noise_source=source,
-        rank=rank,
-        condition_number=cond,
-        singular_values=s,
-        undetermined=undetermined,
-        at_bound=bound_names,
-        misfit=misfit,
-        fit_quality=quality,
-        report=report,
-        method=method,
-        seconds=seconds,
-        compile_seconds=compile_seconds,
-    )
-
-
-def _sub_params(params: Sequence[Param], keep: np.ndarray) -> list[Param]:
-    """One parameter per kept number (named ``name#k`` where a color keeps some of its
-    channels), for :func:`uncertainty` over the numbers not on a bound."""
-    out, k = [], 0
-    for q in params:
-        part = keep[k : k + q.size]
-        k += q.size
-        if np.all(part):
-            out.append(q)
-        elif np.any(part):
-            out += [Param(f"{q.name}#{j}", 1, q.kind) for j in np.flatnonzero(part)]
-    return out
+    return results
 
 
 def _absent(name: str) -> str:

@@ -24,7 +24,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 ALPHA = 0.01
@@ -41,39 +44,62 @@ def chi2_sf(x: float, k: float) -> float:
     return 0.5 * math.erfc(z / math.sqrt(2.0))
 
 
-def moran(residuals: Sequence[np.ndarray]) -> tuple[float | None, float | None]:
-    """Moran's I over neighbouring pixels, and its one-sided (positive correlation)
-    p-value. ``residuals``: images ``(H, W, C)``, NaN where a sample is not used."""
-    num = 0.0
-    ss = 0.0
-    n = 0
-    m = 0
-    deg2 = 0.0
-    total = 0.0
-    for e in residuals:
-        used = np.isfinite(e)
-        total += float(np.sum(e[used]))
-        n += int(np.sum(used))
-    if n < 3:
-        return None, None
-    mean = total / n
-    for e in residuals:
-        z = np.where(np.isfinite(e), e - mean, np.nan)
-        used = np.isfinite(z)
-        zz = np.where(used, z, 0.0)
-        ss += float(np.sum(zz * zz))
-        right = used[:, 1:] & used[:, :-1]
-        down = used[1:] & used[:-1]
-        num += float(np.sum((zz[:, 1:] * zz[:, :-1])[right]))
-        num += float(np.sum((zz[1:] * zz[:-1])[down]))
-        m += int(np.sum(right) + np.sum(down))
-        deg = np.zeros(z.shape)
-        deg[:, 1:] += right
-        deg[:, :-1] += right
-        deg[1:] += down
-        deg[:-1] += down
-        deg2 += float(np.sum(deg[used] ** 2))
-    if m == 0 or ss <= 0:
+def neighbours(pixels: Any, height: int, width: int) -> jax.Array:
+    """For samples at the flat pixel indices ``pixels`` of a ``height x width`` image:
+    the sample at the pixel to the right, below, to the left and above each one,
+    ``(4, n)``, -1 where that pixel has no sample (traceable)."""
+    pixels = jnp.asarray(pixels)
+    index = (
+        jnp.full(height * width, -1, jnp.int32)
+        .at[pixels]
+        .set(jnp.arange(pixels.shape[0], dtype=jnp.int32))
+    )
+    y, x = pixels // width, pixels % width
+    out = []
+    for dy, dx in ((0, 1), (1, 0), (0, -1), (-1, 0)):
+        yy, xx = y + dy, x + dx
+        inside = (yy >= 0) & (yy < height) & (xx >= 0) & (xx < width)
+        j = index[jnp.clip(yy, 0, height - 1) * width + jnp.clip(xx, 0, width - 1)]
+        out.append(jnp.where(inside, j, -1))
+    return jnp.stack(out)
+
+
+def moran_sums(z: Any, used: Any, nb: Any) -> jax.Array:
+    """Moran's sums of one view's residuals: ``(n, ss, num, m, deg2)``, the samples used,
+    their sum of squares, the sum of products over neighbouring pairs (right and down,
+    each pair once), the number of such pairs, and the sum of the squared neighbour
+    counts. ``z``: the residuals ``(n, C)`` minus their mean; ``used``: which count,
+    ``(n, C)``; ``nb``: :func:`neighbours` (pairs are within a channel). Traceable and
+    vmappable; gathers only (no scatter per item)."""
+    z = jnp.asarray(z)
+    used = jnp.asarray(used, bool)
+    z = jnp.where(used, z, 0)
+
+    def pair(k: int) -> tuple[jax.Array, jax.Array]:
+        j = jnp.maximum(nb[k], 0)
+        return (nb[k] >= 0)[:, None] & used & used[j], z[j]
+
+    right, z_right = pair(0)
+    down, z_down = pair(1)
+    left, up = pair(2)[0], pair(3)[0]
+    num = jnp.sum(jnp.where(right, z * z_right, 0)) + jnp.sum(jnp.where(down, z * z_down, 0))
+    deg = right.astype(z.dtype) + down + left + up
+    return jnp.stack(
+        [
+            jnp.sum(used).astype(z.dtype),
+            jnp.sum(z * z),
+            num,
+            (jnp.sum(right) + jnp.sum(down)).astype(z.dtype),
+            jnp.sum(jnp.where(used, deg * deg, 0)),
+        ]
+    )
+
+
+def moran_from_sums(sums: Sequence[float]) -> tuple[float | None, float | None]:
+    """Moran's I and its one-sided (positive correlation) p-value from
+    :func:`moran_sums` (added over views)."""
+    n, ss, num, m, deg2 = (float(x) for x in sums)
+    if n < 3 or m == 0 or not ss > 0:
         return None, None
     s0 = 2.0 * m
     s1 = 4.0 * m
@@ -87,18 +113,35 @@ def moran(residuals: Sequence[np.ndarray]) -> tuple[float | None, float | None]:
     return value, 0.5 * math.erfc(z / math.sqrt(2.0))
 
 
+def moran(residuals: Sequence[np.ndarray]) -> tuple[float | None, float | None]:
+    """Moran's I over neighbouring pixels, and its one-sided (positive correlation)
+    p-value. ``residuals``: images ``(H, W, C)``, NaN where a sample is not used."""
+    images = [np.asarray(e, dtype=np.float64) for e in residuals]
+    n = sum(int(np.sum(np.isfinite(e))) for e in images)
+    if n < 3:
+        return None, None
+    mean = sum(float(np.sum(e[np.isfinite(e)])) for e in images) / n
+    sums = 0.0
+    for e in images:
+        h, w, c = e.shape
+        used = np.isfinite(e).reshape(-1, c)
+        z = np.where(used, e.reshape(-1, c) - mean, 0.0)
+        sums = sums + np.asarray(moran_sums(z, used, neighbours(np.arange(h * w), h, w)))
+    return moran_from_sums(sums)
+
+
 def verdict(
     rss: float,
     n: int,
     dof: int,
     noise: float | None,
     floor: float,
-    residual_images: Sequence[np.ndarray],
+    correlation: tuple[float | None, float | None],
 ) -> tuple[bool | None, dict]:
     """``misfit`` (None where no sample is used) and the ``fit_quality`` figures:
     ``chi2_per_dof`` and ``chi2_p`` (None without a given noise), ``residual_correlation``
-    and ``correlation_p`` (None where no neighbours are used), ``floor_p`` (the
-    chi-squared tail of the residuals against the floor alone)."""
+    and ``correlation_p`` (None where no neighbours are used). ``correlation``: Moran's
+    I and its p-value (:func:`moran_from_sums`)."""
     quality: dict = {
         "chi2_per_dof": None,
         "chi2_p": None,
@@ -113,7 +156,7 @@ def verdict(
         chi2 = rss / (noise**2 + floor**2)
         quality["chi2_per_dof"] = chi2 / dof
         quality["chi2_p"] = chi2_sf(chi2, dof)
-    quality["residual_correlation"], quality["correlation_p"] = moran(residual_images)
+    quality["residual_correlation"], quality["correlation_p"] = correlation
     above_floor = floor <= 0 or chi2_sf(rss / floor**2, dof) < ALPHA
     rejected = (quality["chi2_p"] is not None and quality["chi2_p"] < ALPHA) or (
         quality["correlation_p"] is not None and quality["correlation_p"] < ALPHA

@@ -88,10 +88,11 @@ def child(args) -> dict:
     jax.config.update("jax_enable_x64", True)
     template, images, truth = problem(args.items)
     out: dict = {"devices": len(jax.devices())}
-    first = ds.fit_batch([(template, images)], FREE, round_steps=args.round_steps)
+    rounds = {} if args.round_steps is None else {"round_steps": args.round_steps}
+    first = ds.fit_batch([(template, images)], FREE, **rounds)
     out["compile_seconds"] = first.compile_seconds
     t = time.perf_counter()
-    r = ds.fit_batch([(template, images)], FREE, round_steps=args.round_steps)
+    r = ds.fit_batch([(template, images)], FREE, **rounds)
     out["batch_wall_seconds"] = time.perf_counter() - t
     out["batch_solve_seconds"] = r.seconds
     out["rounds"] = r.rounds
@@ -119,7 +120,7 @@ def child(args) -> dict:
     return out
 
 
-def run(devices: int, items: int, loop: int, round_steps: int) -> dict:
+def run(devices: int, items: int, loop: int, round_steps: int | None) -> dict:
     env = dict(os.environ)
     env["XLA_FLAGS"] = (
         env.get("XLA_FLAGS", "") + " --xla_cpu_experimental_ynn_fusion_type=-reduce"
@@ -133,9 +134,9 @@ def run(devices: int, items: int, loop: int, round_steps: int) -> dict:
         str(items),
         "--loop",
         str(loop),
-        "--round-steps",
-        str(round_steps),
     ]
+    if round_steps is not None:
+        cmd += ["--round-steps", str(round_steps)]
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if r.returncode != 0:
         raise SystemExit(r.stderr)
@@ -146,7 +147,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--items", type=int, default=1000)
     p.add_argument("--loop", type=int, default=50, help="single fits timed for the loop")
-    p.add_argument("--round-steps", type=int, default=8)
+    p.add_argument("--round-steps", type=int, default=None, help="default: fit_batch's")
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()

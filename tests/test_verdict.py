@@ -48,6 +48,33 @@ def test_chi2_tail_matches_scipy(k, bound):
         assert abs(_verdict.chi2_sf(x, k) / p - 1) < bound, (k, p)
 
 
+def test_moran_matches_its_definition_with_a_dense_weight_matrix():
+    """Moran's I and its normal deviate, from the textbook formulas with an explicit
+    0/1 weight matrix over the 4-neighbour pairs of used samples (per channel), on an
+    image with holes: the fragment-space sums (gathers over neighbour indices) agree."""
+    rng = np.random.default_rng(3)
+    h, w, c = 7, 9, 2
+    e = rng.normal(size=(h, w, c)) + np.linspace(0, 1, w)[None, :, None]
+    e[rng.random((h, w, c)) < 0.25] = np.nan
+    used = np.flatnonzero(np.isfinite(e).reshape(-1))
+    coords = [np.unravel_index(i, (h, w, c)) for i in used]
+    n = len(used)
+    W = np.zeros((n, n))
+    for a, (ya, xa, ca) in enumerate(coords):
+        for b, (yb, xb, cb) in enumerate(coords):
+            W[a, b] = ca == cb and abs(ya - yb) + abs(xa - xb) == 1
+    z = e.reshape(-1)[used] - e.reshape(-1)[used].mean()
+    s0 = W.sum()
+    expected = n / s0 * (z @ W @ z) / (z @ z)
+    s1 = 0.5 * np.sum((W + W.T) ** 2)
+    s2 = np.sum((W.sum(0) + W.sum(1)) ** 2)
+    var = (n * n * s1 - n * s2 + 3 * s0**2) / ((n * n - 1) * s0**2) - 1 / (n - 1) ** 2
+    p_expected = stats.norm.sf((expected + 1 / (n - 1)) / np.sqrt(var))
+    value, p = _verdict.moran([e])
+    assert value == pytest.approx(expected, rel=1e-12)
+    assert p == pytest.approx(p_expected, rel=1e-9)
+
+
 def test_moran_null_rate_and_power():
     """Independent Gaussian residuals (with holes, as a mask leaves them): the rejection
     rate at 1% over 400 images lies within the binomial band (at most 3%), and the mean
