@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
@@ -23,12 +24,13 @@ def codes(result: Any) -> Any:
     return result._value
 
 
-def names() -> list[str]:
+@functools.cache
+def names() -> tuple[str, ...]:
     """Status names by code."""
     out = [""] * len(RESULTS)
     for name, item in RESULTS._name_to_item.items():
         out[int(np.asarray(item._value))] = name
-    return out
+    return tuple(out)
 
 
 def status_name(result: Any) -> str:

@@ -331,7 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--solver",
         default=None,
         choices=["lm", "gn", "dogleg", "bfgs", "lbfgs", "cg", "adam"],
-        help="default: Gauss-Newton, then Levenberg-Marquardt where it fails",
+        help="default: the bounded Levenberg-Marquardt (ds.default_solver)",
     )
     b.add_argument(
         "--start",

@@ -59,6 +59,33 @@ def _git_commit() -> str | None:
     return r.stdout.strip() or None
 
 
+class Baseline:
+    """A checkout of another commit (``git worktree``, detached) for a benchmark to run
+    in the same session, removed on exit: ``with Baseline("175175d") as root: ...``."""
+
+    def __init__(self, commit: str) -> None:
+        self.commit = commit
+        self.root: Path | None = None
+
+    def __enter__(self) -> Path:
+        import tempfile  # noqa: PLC0415
+
+        self.root = Path(tempfile.mkdtemp(prefix="diffshade-baseline-")) / "tree"
+        subprocess.run(
+            ["git", "-C", str(REPO), "worktree", "add", "--detach", str(self.root), self.commit],
+            check=True,
+            capture_output=True,
+        )
+        return self.root
+
+    def __exit__(self, *exc: Any) -> None:
+        subprocess.run(
+            ["git", "-C", str(REPO), "worktree", "remove", "--force", str(self.root)],
+            check=False,
+            capture_output=True,
+        )
+
+
 def versions(**extra: Any) -> dict[str, Any]:
     """Python, NumPy, JAX, jaxlib and diffshade versions, the git commit and XLA_FLAGS;
     ``extra`` (e.g. GL_RENDERER) is added as given."""

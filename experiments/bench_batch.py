@@ -9,7 +9,13 @@ the effect of variable projection and of coarse-to-fine on single-fit time; and 
 memory. Each configuration runs in its own process (the device count is fixed when
 JAX starts).
 
-Run: ``python experiments/bench_batch.py [--items 1000] [--loop 50] [--out FILE.json]``.
+With ``--baseline COMMIT`` the one-device batch of that commit (a temporary ``git
+worktree``) runs in the same session, alternating with this tree's ``--pairs`` times,
+and the ratios of the medians are printed and stored: this machine is shared and
+noisy, and only figures from one run compare.
+
+Run: ``python experiments/bench_batch.py [--items 1000] [--loop 50] [--baseline COMMIT]
+[--out FILE.json]``.
 """
 
 from __future__ import annotations
@@ -120,15 +126,21 @@ def child(args) -> dict:
     return out
 
 
-def run(devices: int, items: int, loop: int, round_steps: int | None) -> dict:
+def run(
+    devices: int, items: int, loop: int, round_steps: int | None, tree: Path | None = None
+) -> dict:
+    """One configuration in its own process; ``tree``: another checkout's benchmark."""
     env = dict(os.environ)
     env["XLA_FLAGS"] = (
         env.get("XLA_FLAGS", "") + " --xla_cpu_experimental_ynn_fusion_type=-reduce"
         f" --xla_force_host_platform_device_count={devices}"
     ).strip()
+    script = __file__ if tree is None else str(tree / "experiments" / "bench_batch.py")
+    if tree is not None:
+        env["PYTHONPATH"] = str(tree)
     cmd = [
         sys.executable,
-        __file__,
+        script,
         "--child",
         "--items",
         str(items),
@@ -148,6 +160,8 @@ def main() -> None:
     p.add_argument("--items", type=int, default=1000)
     p.add_argument("--loop", type=int, default=50, help="single fits timed for the loop")
     p.add_argument("--round-steps", type=int, default=None, help="default: fit_batch's")
+    p.add_argument("--baseline", default=None, help="a commit to compare with in this run")
+    p.add_argument("--pairs", type=int, default=3, help="alternating runs with the baseline")
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -193,9 +207,41 @@ def main() -> None:
         f"{one['single_plain_solve_seconds'] * 1e3:.2f} ms, coarse-to-fine "
         f"{one['single_coarse_to_fine_solve_seconds'] * 1e3:.2f} ms"
     )
+    baseline = compare(args) if args.baseline else None
     if args.out:
         meta = {"hardware": _common.hardware(), "versions": _common.versions()}
-        _common.write_json(args.out, {**meta, "items": args.items, "results": results})
+        _common.write_json(
+            args.out, {**meta, "items": args.items, "results": results, "baseline": baseline}
+        )
+
+
+KEYS = ("batch_wall_seconds", "batch_solve_seconds", "compile_seconds")
+
+
+def compare(args) -> dict:
+    """The one-device batch here and at ``args.baseline``, alternating, in this run."""
+    import statistics  # noqa: PLC0415
+
+    runs: dict[str, list[dict]] = {"this": [], "baseline": []}
+    with _common.Baseline(args.baseline) as tree:
+        for _ in range(args.pairs):
+            runs["this"].append(run(1, args.items, 0, args.round_steps))
+            runs["baseline"].append(run(1, args.items, 0, None, tree))
+    med = {who: {k: statistics.median(r[k] for r in rs) for k in KEYS} for who, rs in runs.items()}
+    ratios = {k: med["baseline"][k] / med["this"][k] for k in KEYS}
+    print(f"  against {args.baseline}, medians of {args.pairs} alternating runs (1 device):")
+    for k in KEYS:
+        print(
+            f"    {k:22s} this {med['this'][k]:6.2f} s, baseline {med['baseline'][k]:6.2f} s: "
+            f"{ratios[k]:.2f}x"
+        )
+    return {
+        "commit": args.baseline,
+        "pairs": args.pairs,
+        "runs": runs,
+        "medians": med,
+        "speedup": ratios,
+    }
 
 
 if __name__ == "__main__":
