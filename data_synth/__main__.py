@@ -1,7 +1,8 @@
 """``python -m data_synth --n N --seed S --out DIR [options]``: generate a dataset.
 
 Exit status 0 on success, 1 when the folder may not be written (it holds another
-dataset, or this one without ``--resume``), 2 for bad arguments.
+dataset, or this one without ``--resume``; it cannot be created), 2 for bad arguments
+or a folder that another run holds (locked).
 """
 
 from __future__ import annotations
@@ -19,6 +20,14 @@ def _noise(spec: str) -> str:
         raise argparse.ArgumentTypeError(str(e).removeprefix("noise: ")) from None
 
 
+def _whole(text: str) -> int:
+    """A whole number (range checks are make_settings')."""
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+
+
 def parser() -> argparse.ArgumentParser:
     from ._presets import PRESETS  # noqa: PLC0415
 
@@ -26,8 +35,8 @@ def parser() -> argparse.ArgumentParser:
         prog="python -m data_synth",
         description="Render a synthetic dataset of lit spheres with known ground truth.",
     )
-    p.add_argument("--n", type=int, required=True, help="number of samples")
-    p.add_argument("--seed", type=int, required=True, help="random seed (>= 0)")
+    p.add_argument("--n", type=_whole, required=True, help="number of samples")
+    p.add_argument("--seed", type=_whole, required=True, help="random seed (>= 0)")
     p.add_argument("--out", required=True, help="output folder (created if needed)")
     p.add_argument("--preset", default="general", choices=list(PRESETS), help="default: general")
     p.add_argument(
@@ -40,7 +49,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--bits", default="float", choices=["8", "float"], help="float (EXR) or 8 (EXR + PNG)"
     )
-    p.add_argument("--size", type=int, default=64, metavar="PX", help="image size (default 64)")
+    p.add_argument("--size", type=_whole, default=64, metavar="PX", help="image size (default 64)")
     p.add_argument("--resume", action="store_true", help="complete or repair a dataset in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -74,6 +83,9 @@ def main(argv: list[str] | None = None) -> int:
     except DatasetError as e:
         print(f"python -m data_synth: error: {e}", file=sys.stderr)
         return 1
+    except (ValueError, OSError) as e:  # InUseError (locked) among them
+        print(f"python -m data_synth: error: {e}", file=sys.stderr)
+        return 2
     print(f"wrote {summary.manifest}: {summary.generated} samples rendered, {summary.reused} kept")
     return 0
 

@@ -25,6 +25,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 import diffshade as ds
+from diffshade._lock import locked_folder
 from diffshade._progress import Progress
 
 from ._manifest import (
@@ -78,8 +79,8 @@ def make_settings(
     if str(bits) not in BITS:
         raise ValueError(f"bits must be 8 or 'float', got {bits!r}")
     return {
-        "n": _integer("n", n, 0),
-        "seed": _integer("seed", seed, 0),
+        "n": _integer("n", n, 0, 10**7),
+        "seed": _integer("seed", seed, 0, 2**63 - 1),
         "preset": preset,
         "noise": parse_noise(noise).spec,
         "bits": str(bits),
@@ -226,14 +227,26 @@ def generate(
     height in pixels. A folder that already holds a manifest is refused unless
     ``resume`` is true and its settings are the same; then intact samples are kept and
     missing or corrupt ones rendered again. ``progress`` draws a bar on stderr.
-    Raises :class:`DatasetError` for a folder it may not write into.
+    Raises :class:`DatasetError` for a folder it may not write into, and
+    ``diffshade._lock.InUseError`` while another run holds the folder's lock.
     """
     settings = make_settings(n, seed, preset, noise, bits, size)
     root = Path(out)
+    if root.exists() and not root.is_dir():
+        raise DatasetError(f"{root}: exists and is not a folder")
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise DatasetError(f"{root}: cannot create the folder ({e.strerror or e})") from None
+    # One run at a time per folder: the lock is held from the check to the last write.
+    with locked_folder(root):
+        return _generate(root, settings, noise, resume, progress)
+
+
+def _generate(root: Path, settings: dict, noise: Any, resume: bool, progress: bool) -> Summary:
     wanted = _manifest(settings, {}, False)
     entries = prepare(root, wanted, resume)
     reused = len(entries)
-    root.mkdir(parents=True, exist_ok=True)
     job = Job(root, settings, parse_noise(noise))
     path = root / MANIFEST
     complete = False

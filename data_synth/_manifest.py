@@ -87,7 +87,7 @@ def read_manifest(root: Path) -> dict | None:
         return None
     try:
         manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
         raise DatasetError(f"{path}: not a readable manifest ({e})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         got = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
@@ -97,6 +97,8 @@ def read_manifest(root: Path) -> dict | None:
             raise DatasetError(f"{path}: the manifest has no {key!r}")
     if not isinstance(manifest["samples"], list):
         raise DatasetError(f"{path}: 'samples' must be a list")
+    if not isinstance(manifest["settings"], dict):
+        raise DatasetError(f"{path}: 'settings' must be an object")
     return manifest
 
 

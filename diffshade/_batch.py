@@ -38,7 +38,15 @@ from ._engine import (
     shininess_scan,
     to_solved,
 )
-from ._fit import View, _CompileClock, _prepare, closed_form_colors, default_solver
+from ._fit import (
+    View,
+    _CompileClock,
+    _prepare,
+    check_count,
+    check_options,
+    closed_form_colors,
+    default_solver,
+)
 from ._params import BOUNDARY_OFFSET, Param, initial, param, put, resolve
 from ._problem import _natural, _Problem, _residuals, _sum_of_squares, _View
 from ._report import _rtol, _target_eps, report, rounding_floor, summarize
@@ -297,17 +305,34 @@ def fit_batch(
       it continue, compacted, in a second round (see the module docstring and
       :data:`ROUND_STEPS`).
     """
-    views = [
-        v if isinstance(v, View) else View(*v)
-        for v in (views if isinstance(views, list) else list(views))
-    ]
+    if isinstance(views, View) or (
+        isinstance(views, tuple) and len(views) in (2, 3) and isinstance(views[0], Scene)
+    ):
+        views = [views]
+    if not isinstance(views, list | tuple):
+        raise ValueError(
+            f"views: expected a list of (scene, images) pairs, got {type(views).__name__}"
+        )
+    for k, v in enumerate(views):
+        if not isinstance(v, View) and not (
+            isinstance(v, tuple | list) and len(v) in (2, 3) and isinstance(v[0], Scene)
+        ):
+            raise ValueError(
+                f"views[{k}]: expected (scene, images) or View, got {type(v).__name__}"
+            )
+    views = [v if isinstance(v, View) else View(*v) for v in views]
     if not views:
         raise ValueError("views: at least one (scene, images) pair is needed")
+    check_options(noise, max_steps, tolerance)
+    check_count("starts", starts)
+    check_count("round_steps", round_steps)
     dtype = jnp.result_type(float) if dtype is None else dtype
     first = views[0].scene
     params = resolve(first, free)
     images = [np.asarray(v.image) for v in views]
-    B = images[0].shape[0]
+    B = images[0].shape[0] if images[0].ndim else 0
+    if B == 0:
+        raise ValueError("views[0].image: the batch is empty (a leading axis of 0 items)")
     for k, im in enumerate(images):
         if im.ndim not in (3, 4) or im.shape[0] != B:
             raise ValueError(

@@ -79,6 +79,10 @@ def _as_views(views: Any) -> list[View]:
         return [views]
     if isinstance(views, tuple) and len(views) in (2, 3) and isinstance(views[0], Scene):
         return [View(*views)]
+    if not isinstance(views, list | tuple):
+        raise ValueError(
+            f"views: expected (scene, image), a View, or a list of them, got {type(views).__name__}"
+        )
     out = []
     for k, v in enumerate(views):
         if isinstance(v, View):
@@ -90,6 +94,25 @@ def _as_views(views: Any) -> list[View]:
     if not out:
         raise ValueError("views: at least one (scene, image) pair is needed")
     return out
+
+
+def check_options(noise: Any, max_steps: Any, tolerance: Any) -> None:
+    """The options shared by ``fit`` and ``fit_batch``; a ValueError names the bad one."""
+    if noise is not None and not (
+        isinstance(noise, int | float | np.floating)
+        and not isinstance(noise, bool)
+        and math.isfinite(noise)
+        and noise > 0
+    ):
+        raise ValueError(f"noise: expected a finite number > 0 (or None), got {noise!r}")
+    check_count("max_steps", max_steps)
+    if not (isinstance(tolerance, int | float) and math.isfinite(tolerance) and tolerance > 0):
+        raise ValueError(f"tolerance: expected a finite number > 0, got {tolerance!r}")
+
+
+def check_count(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise ValueError(f"{name}: expected a whole number >= 1, got {value!r}")
 
 
 def closed_form_colors(params: Sequence[Param], separable: bool | str) -> tuple[int, ...]:
@@ -232,6 +255,7 @@ def fit(
       starts from there. A cheap way to widen the basin of convergence.
     """
     views = _as_views(views)
+    check_options(noise, max_steps, tolerance)
     if coarse_to_fine:
         return _coarse_to_fine(
             views,

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import difflib
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -33,6 +34,9 @@ from ._scene import (
 )
 
 SCENE_ATTRIBUTE = "diffshade:scene"
+MAX_SCENE_BYTES = 16 << 20  # a scene file larger than this is refused unread
+# Keys of projections and geometries whose values are numbers.
+NUMERIC_KEYS = ("left", "right", "bottom", "top", "near", "far", "fovy", "aspect", "radius")
 IMAGE_FORMATS = (".exr", ".png")
 
 
@@ -74,8 +78,33 @@ def _integer(where: str, v: Any) -> Any:
     return v
 
 
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _numbers(where: str, d: dict, keys: tuple[str, ...], nullable: tuple[str, ...] = ()) -> None:
+    """The values of ``keys`` in ``d`` are JSON numbers or lists of numbers (a string
+    such as "25" is not a number; null is allowed only for ``nullable`` keys)."""
+    for key in keys:
+        if key not in d or (d[key] is None and key in nullable):
+            continue
+        v = d[key]
+        items = v if isinstance(v, list) else [v]
+        if not items or not all(_is_number(x) for x in items):
+            raise ValueError(
+                f"{where}.{key}: expected a number or a list of numbers, got {_show(v)}"
+            )
+
+
+def _show(v: Any) -> str:
+    """A JSON value as written (null, strings quoted), cut short."""
+    text = json.dumps(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def _material(where: str, d: Any) -> Material:
     _check_keys(where, d, (*Material.colors, "shininess"))
+    _numbers(where, d, (*Material.colors, "shininess"))
     return _build(where, Material, d)
 
 
@@ -88,6 +117,7 @@ def _tagged(where: str, d: Any, kinds: dict[str, type], default: str) -> Any:
         raise ValueError(f"{where}.type must be one of {', '.join(kinds)}; got {kind!r}")
     cls = kinds[kind]
     _check_keys(where, d, ("type", *cls.keys))
+    _numbers(where, d, tuple(k for k in cls.keys if k in NUMERIC_KEYS))
     return _build(where, cls, d)
 
 
@@ -107,12 +137,18 @@ def scene_from_dict(d: dict) -> Scene:
     if "projection" in d:
         kw["projection"] = _tagged("projection", d["projection"], PROJECTIONS, "ortho")
     if "modelview" in d:
-        kw["modelview"] = d["modelview"]
+        mv = d["modelview"]
+        rows = mv if isinstance(mv, list) and all(isinstance(r, list) for r in mv) else [mv]
+        for r in rows:
+            _numbers("scene", {"modelview": r}, ("modelview",))
+        kw["modelview"] = mv
     if "clear_color" in d:
+        _numbers("scene", d, ("clear_color",))
         kw["clear_color"] = d["clear_color"]
     if "light_model" in d:
         lm = d["light_model"]
         _check_keys("light_model", lm, ("ambient", "local_viewer", "two_side", "color_control"))
+        _numbers("light_model", lm, ("ambient",))
         kw["light_model"] = _build("light_model", LightModel, lm)
     if "lights" in d:
         lights = d["lights"]
@@ -121,6 +157,7 @@ def scene_from_dict(d: dict) -> Scene:
         built = []
         for i, light in enumerate(lights):
             _check_keys(f"lights[{i}]", light, Light.keys)
+            _numbers(f"lights[{i}]", light, Light.keys, nullable=("diffuse", "specular"))
             built.append(_build(f"lights[{i}]", Light, light))
         kw["lights"] = built
     if "material" in d:
@@ -133,25 +170,79 @@ def scene_from_dict(d: dict) -> Scene:
 
 
 def load_scene(source: str | os.PathLike | dict) -> Scene:
-    """A :class:`Scene` from a JSON file, a JSON string, or an already parsed dict."""
+    """A :class:`Scene` from a JSON file, a JSON string, or an already parsed dict.
+
+    Files are read up to :data:`MAX_SCENE_BYTES`; the JSON must be strict (no
+    duplicate keys, no ``NaN``/``Infinity``, numbers as numbers). Every problem is a
+    ``ValueError`` (``FileNotFoundError`` for a missing file) that names the file or
+    the field."""
     if isinstance(source, dict):
         return scene_from_dict(source)
-    text = str(source)
+    if not isinstance(source, str | os.PathLike):
+        raise ValueError(
+            f"scene: expected a file path, a JSON string or a dict, got {type(source).__name__}"
+        )
+    text = os.fspath(source)
     if isinstance(source, str) and text.lstrip().startswith("{"):
         where = "scene JSON"
     else:
         where = text
         try:
-            text = Path(source).read_text()
+            with open(source, "rb") as f:
+                data = f.read(MAX_SCENE_BYTES + 1)
         except FileNotFoundError:
             raise FileNotFoundError(f"scene file not found: {source}") from None
         except OSError as e:
-            raise ValueError(f"cannot read scene file {source}: {e}") from None
+            raise ValueError(f"cannot read scene file {source}: {e.strerror or e}") from None
+        if len(data) > MAX_SCENE_BYTES:
+            raise ValueError(
+                f"{source}: larger than {MAX_SCENE_BYTES >> 20} MiB, too large for a scene file"
+            )
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise ValueError(f"{source}: not UTF-8 text (byte {e.start})") from None
+    return scene_from_dict(parse_json(text, where))
+
+
+def parse_json(text: str, where: str) -> Any:
+    """Strict JSON: duplicate keys, ``NaN``/``Infinity``, numbers of more than 100
+    digits and nesting deeper than the parser allows are errors naming ``where``."""
+
+    def pairs(items: list[tuple[str, Any]]) -> dict:
+        out: dict = {}
+        for k, v in items:
+            if k in out:
+                raise ValueError(f"{where}: duplicate key {k!r}")
+            out[k] = v
+        return out
+
+    def constant(name: str) -> Any:
+        raise ValueError(f"{where}: {name} is not a JSON number")
+
+    def integer(digits: str) -> int:
+        if len(digits) > 100:
+            raise ValueError(f"{where}: a number with {len(digits)} digits is too large")
+        return int(digits)
+
+    def real(digits: str) -> float:
+        v = float(digits)
+        if not math.isfinite(v):
+            raise ValueError(f"{where}: the number {digits[:30]} is too large")
+        return v
+
     try:
-        d = json.loads(text)
+        return json.loads(
+            text,
+            object_pairs_hook=pairs,
+            parse_constant=constant,
+            parse_int=integer,
+            parse_float=real,
+        )
     except json.JSONDecodeError as e:
         raise ValueError(f"{where}: not valid JSON ({e})") from None
-    return scene_from_dict(d)
+    except RecursionError:
+        raise ValueError(f"{where}: nested too deeply") from None
 
 
 # ----------------------------------------------------------------------- JSON out
@@ -212,6 +303,12 @@ def atomic_write(path: str | os.PathLike, write: Any, suffix: str | None = None)
     writer by extension); on any error it is removed."""
     path = Path(path)
     suffix = path.suffix if suffix is None else suffix
+    folder = path.parent
+    if not folder.is_dir():
+        what = "is not a folder" if folder.exists() else "does not exist"
+        raise FileNotFoundError(f"{path}: the output folder {folder} {what}")
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: is a folder, not a file")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{suffix}", dir=path.parent)
     os.close(fd)
     try:
@@ -279,7 +376,13 @@ def write_image(path: str | os.PathLike, image: Any, scene: Scene | None = None)
     h, w, c = a.shape
     oiio = _oiio()
     if ext == ".exr":
-        data = np.ascontiguousarray(a, dtype=np.float32)
+        with np.errstate(over="ignore"):
+            data = np.ascontiguousarray(a, dtype=np.float32)
+        if not np.all(np.isfinite(data)):
+            raise ValueError(
+                f"{path}: image has values beyond float32's range (about 3.4e38); refusing "
+                "to write it"
+            )
         spec = oiio.ImageSpec(w, h, c, "float")
         spec.attribute("compression", "zip")
         spec.attribute("DateTime", "1970:01:01 00:00:00")
@@ -293,12 +396,12 @@ def write_image(path: str | os.PathLike, image: Any, scene: Scene | None = None)
     def write(tmp: str) -> None:
         out = oiio.ImageOutput.create(tmp)
         if out is None:
-            raise ImageFileError(f"{path}: {oiio.geterror()}")
+            raise ImageFileError(f"{path}: {_message(oiio.geterror())}")
         try:
             if not out.open(tmp, spec):
-                raise ImageFileError(f"{path}: {out.geterror()}")
+                raise ImageFileError(f"{path}: {_message(out.geterror())}")
             if not out.write_image(data):
-                raise ImageFileError(f"{path}: {out.geterror()}")
+                raise ImageFileError(f"{path}: {_message(out.geterror())}")
         finally:
             out.close()
 
@@ -312,7 +415,8 @@ def _open(path: str | os.PathLike) -> Any:
     oiio = _oiio()
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
-        raise ImageFileError(f"{path}: cannot read image ({oiio.geterror() or 'unknown format'})")
+        why = _message(oiio.geterror()) or "unknown format"
+        raise ImageFileError(f"{path}: cannot read image ({why})")
     return inp
 
 
@@ -334,7 +438,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         else:
             a = inp.read_image("float")
         if a is None:
-            raise ImageFileError(f"{path}: cannot read image ({inp.geterror()})")
+            raise ImageFileError(f"{path}: cannot read image ({_message(inp.geterror())})")
     finally:
         inp.close()
     a = np.asarray(a, dtype=np.float32)
@@ -350,4 +454,10 @@ def read_image_scene(path: str | os.PathLike) -> Scene | None:
         text = inp.spec().getattribute(SCENE_ATTRIBUTE)
     finally:
         inp.close()
-    return None if text is None else scene_from_dict(json.loads(text))
+    return None if text is None else scene_from_dict(parse_json(text, f"{path} header"))
+
+
+def _message(text: str) -> str:
+    """OpenImageIO's error text on one line, each distinct line once."""
+    lines = [" ".join(line.split()) for line in (text or "").splitlines()]
+    return "; ".join(dict.fromkeys(line for line in lines if line))

@@ -203,8 +203,13 @@ def _load_mesh(path: str, mtime: float) -> MeshData:
         m = trimesh.load(path, process=False)
         if isinstance(m, trimesh.Scene):  # GLB and friends: the scene's meshes, placed
             m = m.to_geometry() if len(m.geometry) else None
+    except (ImportError, UnicodeDecodeError):  # bytes it then tried to decode as text
+        raise ValueError(
+            f"Mesh.path: {path} is not a mesh file that trimesh can read (neither a valid "
+            "binary file nor text)"
+        ) from None
     except Exception as e:  # trimesh raises many kinds of errors for bad files
-        raise ValueError(f"Mesh.path: cannot load {path}: {e}") from None
+        raise ValueError(f"Mesh.path: cannot load {path}: {' '.join(str(e).split())}") from None
     if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0:
         raise ValueError(f"Mesh.path: {path} holds no triangles")
     normals = np.asarray(m.vertex_normals, np.float64)  # from the file, else area-weighted

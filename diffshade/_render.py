@@ -21,6 +21,12 @@ from ._safe import Vec3
 from ._scene import Material, Scene, Sphere
 
 
+def _require_scene(scene: Any) -> None:
+    if not isinstance(scene, Scene):
+        hint = " (read a scene file with ds.load_scene)" if isinstance(scene, str | dict) else ""
+        raise ValueError(f"scene: expected a ds.Scene, got {type(scene).__name__}{hint}")
+
+
 def fragments(scene: Scene) -> Fragments:
     """The geometry stage: which surface point and normal each pixel sees.
 
@@ -28,6 +34,7 @@ def fragments(scene: Scene) -> Fragments:
     viewport; compute it once and pass it to :func:`shade` for every change of
     material or lights.
     """
+    _require_scene(scene)
     if isinstance(scene.geometry, Sphere):
         return _sphere_fragments(scene)
     if hasattr(scene.geometry, "mesh"):
@@ -169,6 +176,9 @@ def shade(scene: Scene, frags: Fragments, *, terms: bool = False) -> Any:
     too (zero where nothing is covered): the emission and ambient sum, and the
     diffuse and specular contribution of every light, before the clamp.
     """
+    _require_scene(scene)
+    if not isinstance(frags, Fragments | MeshFragments):
+        raise ValueError(f"frags: expected ds.fragments(scene), got {type(frags).__name__}")
     color, t = shade_samples(scene, frags)
     image = frags.to_image(color, background(scene))
     if not terms:

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
+import traceback
 from pathlib import Path
 
 from ._xla import set_cpu_flags
@@ -12,6 +14,28 @@ from ._xla import set_cpu_flags
 
 class CommandError(Exception):
     """A user error: printed as one line, exit status 2."""
+
+
+def positive_float(text: str) -> float:
+    """An option's value: a finite number > 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return v
+
+
+def count(text: str) -> int:
+    """An option's value: a whole number >= 1 (at most 10^9)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if not 1 <= v <= 10**9:
+        raise argparse.ArgumentTypeError(f"expected a whole number from 1 to 10^9, got {text!r}")
+    return v
 
 
 def _render(args: argparse.Namespace) -> None:
@@ -127,14 +151,14 @@ def _enable_compile_cache() -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-def _fit(args: argparse.Namespace) -> None:
-    import json  # noqa: PLC0415
-
+def _fit(args: argparse.Namespace) -> int:
     import jax  # noqa: PLC0415
 
     jax.config.update("jax_enable_x64", True)
     _enable_compile_cache()
     import diffshade as ds  # noqa: PLC0415
+
+    from ._batchfile import dumps  # noqa: PLC0415
 
     pairs = args.views
     if len(pairs) % 2 or not pairs:
@@ -161,9 +185,10 @@ def _fit(args: argparse.Namespace) -> None:
         max_steps=max_steps,
     )
     if args.json:
-        print(json.dumps(result.to_json()))
+        print(dumps(result.to_json()))
     else:
         print(result.summary())
+    return 0 if result.status == "successful" else 1
 
 
 def _structure_key(scene) -> str:
@@ -187,9 +212,7 @@ def _structure_key(scene) -> str:
     return json.dumps(d, sort_keys=True)
 
 
-def _fit_batch(args: argparse.Namespace) -> None:
-    import json  # noqa: PLC0415
-
+def _fit_batch(args: argparse.Namespace) -> int:
     import jax  # noqa: PLC0415
 
     jax.config.update("jax_enable_x64", True)
@@ -198,36 +221,38 @@ def _fit_batch(args: argparse.Namespace) -> None:
 
     import data_synth  # noqa: PLC0415
     import diffshade as ds  # noqa: PLC0415
+    from data_synth._manifest import MANIFEST, sha256_file  # noqa: PLC0415
     from diffshade._params import START_VALUES, allowed_names, get, param  # noqa: PLC0415
     from diffshade._report import json_value  # noqa: PLC0415
 
-    dataset = data_synth.load(args.dataset)
-    done: set[str] = set()
-    out_path = Path(args.out) if args.out else None
-    if out_path is not None and out_path.exists():
-        kept = []
-        for line in out_path.read_text().splitlines():
-            try:
-                done.add(json.loads(line)["id"])
-                kept.append(line)
-            except (ValueError, KeyError, TypeError):
-                continue  # a line cut short by an interrupted run: that item is redone
-        from ._io import atomic_write  # noqa: PLC0415
+    from ._batchfile import Output, dumps, header  # noqa: PLC0415
+    from ._params import resolve  # noqa: PLC0415
 
-        text = "".join(line + "\n" for line in kept)
-        atomic_write(out_path, lambda tmp: Path(tmp).write_text(text))
-    todo = [s for s in dataset if s.id not in done]
+    dataset = data_synth.load(args.dataset)
     free = [n.strip() for n in args.free.split(",") if n.strip()]
+    if dataset:
+        resolve(dataset[0].views[0].scene, free)  # bad names fail before --out is touched
+    head = header(
+        sha256_file(Path(args.dataset) / MANIFEST),
+        free,
+        args.solver or "default",
+        args.start,
+        args.starts,
+    )
+    out = Output(args.out, head) if args.out else None
+    if out is None:
+        print(dumps(head), flush=True)
+    done = out.done if out is not None else set()
+    todo = [s for s in dataset if s.id not in done]
     groups: dict[tuple, list] = {}
     for sample in todo:
         key = (len(sample.views),) + tuple(
             (_structure_key(v.scene), v.image.shape) for v in sample.views
         )
         groups.setdefault(key, []).append(sample)
-    sink = out_path.open("a") if out_path is not None else sys.stdout
     from ._progress import Progress  # noqa: PLC0415
 
-    total, finished = len(todo), 0
+    total, finished, failed = len(todo), 0, 0
     bar = Progress(total, label="fit-batch")
     try:
         for samples in groups.values():
@@ -259,27 +284,41 @@ def _fit_batch(args: argparse.Namespace) -> None:
                     starts=args.starts,
                 )
                 share = result.seconds / len(chunk)
+                lines = []
                 for sample, item in zip(chunk, result.items, strict=True):
-                    line = {
-                        "id": sample.id,
-                        **item,
-                        "params": {k: json_value(v) for k, v in item["params"].items()},
-                        "stderr": {k: json_value(v) for k, v in item["stderr"].items()},
-                        "seconds": share,
-                        "compile_seconds": result.compile_seconds,
-                    }
-                    sink.write(json.dumps(line) + "\n")
-                sink.flush()
+                    lines.append(
+                        {
+                            "id": sample.id,
+                            **item,
+                            "params": {k: json_value(v) for k, v in item["params"].items()},
+                            "stderr": {k: json_value(v) for k, v in item["stderr"].items()},
+                            "seconds": share,
+                            "compile_seconds": result.compile_seconds,
+                        }
+                    )
+                    failed += item["status"] != "successful"
+                if out is not None:
+                    out.write(lines)
+                else:
+                    print("".join(dumps(x) + "\n" for x in lines), end="", flush=True)
                 finished += len(chunk)
                 bar.update(finished)
     finally:
-        if sink is not sys.stdout:
-            sink.close()
+        if out is not None:
+            out.close()
     bar.close(finished, f"{len(done)} already done" if done else "")
+    return 1 if failed else 0
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with a usage error as one line (and exit status 2)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="diffshade",
         description="Differentiable OpenGL fixed-function lighting: render and fit lit spheres.",
     )
@@ -305,7 +344,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     f.add_argument("--json", action="store_true", help="print one JSON object")
     f.add_argument(
-        "--noise", type=float, default=None, help="the images' noise standard deviation, if known"
+        "--noise",
+        type=positive_float,
+        default=None,
+        help="the images' noise standard deviation (> 0), if known",
     )
     f.add_argument(
         "--srgb",
@@ -315,7 +357,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument(
         "--plain", action="store_true", help="solve all parameters together (no closed-form colors)"
     )
-    f.add_argument("--max-steps", type=int, default=None)
+    f.add_argument(
+        "--max-steps", type=count, default=None, help="at most this many steps (default 256)"
+    )
     f.set_defaults(run=_fit)
     b = sub.add_parser("fit-batch", help="fit every sample of a data_synth dataset")
     b.add_argument("--dataset", required=True, help="a data_synth dataset folder")
@@ -340,8 +384,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="start the free parameters at neutral values (colors 0.5, shininess "
         "20, ...) or at the scenes' own values",
     )
-    b.add_argument("--starts", type=int, default=1, help="starts per item (multi-start)")
-    b.add_argument("--chunk", type=int, default=256, help="items per batch")
+    b.add_argument("--starts", type=count, default=1, help="starts per item (multi-start)")
+    b.add_argument("--chunk", type=count, default=256, help="items per batch")
     b.set_defaults(run=_fit_batch)
     d = sub.add_parser("demo", help="render the lecture's sphere (no arguments needed)")
     d.add_argument("--out", default=".", help="folder for the images (default: here)")
@@ -349,12 +393,39 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_BUG = 0, 1, 2, 70
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run a command. Exit status: 0 done (a fit that succeeded), 1 a fit that did not
+    succeed (or found no pixel with information), 2 bad input (one line on standard
+    error naming the file, field or option), 70 a bug (with its traceback)."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:  # --help (0) or a usage error (2, already printed)
+        return int(e.code or 0)
     set_cpu_flags()
     try:
-        args.run(args)
-    except (CommandError, ValueError, OSError) as e:
-        print(f"diffshade {args.command}: error: {e}", file=sys.stderr)
-        return 2
-    return 0
+        status = args.run(args)
+    except KeyboardInterrupt:
+        print(f"diffshade {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except (CommandError, ValueError, OSError, RecursionError, OverflowError) as e:
+        print(f"diffshade {args.command}: error: {_one_line(e)}", file=sys.stderr)
+        return EXIT_USAGE
+    except Exception:
+        traceback.print_exc()
+        print(
+            f"diffshade {args.command}: internal error: this is a bug in diffshade; please "
+            "report it with the command line and the traceback above",
+            file=sys.stderr,
+        )
+        return EXIT_BUG
+    return EXIT_OK if status is None else status
+
+
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split()) or type(e).__name__
+    if isinstance(e, RecursionError):
+        return "input nested too deeply"
+    return text
