@@ -131,8 +131,8 @@ def _scan_restart(runner: Runner, solve: Any, u0: np.ndarray, out: tuple) -> Non
     """The shininess-scan restart, after a separable or a plain ``solve`` alike (``solve``
     returns theta, code, steps and validity for rows): for the rows above the floor where
     :func:`restart_helps`, solve again from the scan's start and keep the new result where
-    it is valid and fits better (or the old one was not valid). Updates ``out`` (theta,
-    code, steps, valid) in place."""
+    it fits better (or only it is valid). Updates ``out`` (theta, code, steps, valid) in
+    place."""
     theta, code, steps, valid = out
     if shininess_index(runner.params) is None or not runner.scans:
         return
@@ -146,9 +146,12 @@ def _scan_restart(runner: Runner, solve: Any, u0: np.ndarray, out: tuple) -> Non
         return
     th2, c2, st2, v2 = solve(todo, restart[np.searchsorted(open_, todo)])
     steps[todo] += st2
-    better = v2 & (~valid[todo] | (runner.rss(todo, th2) < runner.rss(todo, theta[todo])))
+    # Keep the restart where it fits better (its residuals as clamped, valid or not: an
+    # invalid one is then finished by the plain solve), or where only it is valid.
+    lower = runner.rss(todo, th2) < runner.rss(todo, theta[todo])
+    better = lower | (v2 & ~valid[todo])
     keep = todo[better]
-    theta[keep], code[keep], valid[keep] = th2[better], c2[better], True
+    theta[keep], code[keep], valid[keep] = th2[better], c2[better], v2[better]
 
 
 def drive(runner: Runner, u0: np.ndarray, separable: bool) -> dict[str, np.ndarray]:

@@ -329,10 +329,16 @@ def report(
     bound_names = [[] if n[i] == 0 else names for i, names in enumerate(bound_names)]
     inner = ~bound
     dof = np.maximum(n - np.sum(inner, axis=1), 1)
+    # The noise behind the standard errors is never below the data's floor (their
+    # rounding: 8-bit steps, or a float32 render's error): residuals smaller than that
+    # are the rounding of a smooth image, not independent noise.
     if noise is not None:
-        sigma, source = np.full(B, float(noise)), "given"
+        sigma = np.full(B, math.hypot(float(noise), floor))
+        sources = ["given"] * B
     else:
-        sigma, source = np.where(n > 0, np.sqrt(rss / dof), 0.0), "residuals"
+        estimate = np.where(n > 0, np.sqrt(rss / dof), 0.0)
+        sigma = np.maximum(estimate, floor)
+        sources = ["residuals" if e >= floor else "the data's floor" for e in estimate]
     sigma_id = np.maximum(sigma, quantum)  # for identifiability: never below the quantization
     scale = np.maximum(np.abs(theta), 1e-3)
     Rs = np.asarray(summary.R, dtype=np.float64) * scale[:, None, :]
@@ -380,7 +386,7 @@ def report(
             float(rss[i]),
             int(n[i]),
             int(n[i] - rank[i]),
-            float(sigma[i]) if noise is not None else None,
+            float(noise) if noise is not None else None,
             floor,
             correlation,
         )
@@ -421,7 +427,7 @@ def report(
                 rms=float(rms[i]),
                 residuals=int(n[i]),
                 noise=float(sigma[i]),
-                noise_source=source,
+                noise_source=sources[i],
                 rank=int(rank[i]),
                 condition_number=float(cond[i]),
                 singular_values=s_all[i],

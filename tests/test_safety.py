@@ -329,3 +329,50 @@ def test_file_errors_name_the_file(tmp_path, capsys):
     assert "\n" not in message
     parts = message.split("; ")
     assert len(parts) == len(set(parts)), message
+
+
+# ------------------------------------------------------------ the data's floor
+
+
+def test_standard_errors_respect_a_float32_renders_precision(tmp_path):
+    """The issue's case: a float32 render written as EXR and fitted in float64. The
+    residuals (about 1e-8) are the render's rounding, not noise: the standard errors use
+    the floor of the data (a float32 render's error), so the truth lies within 3 of them
+    (the residual-based errors put the specular 80 sigma away)."""
+    import jax.numpy as jnp
+
+    truth = ds.Scene(
+        viewport=ds.Viewport(96, 96),
+        lights=[ds.Light(position=(1, 1, 1, 0))],
+        material=ds.Material(diffuse=(0.5, 0.4, 0.3), specular=(0.9, 0.9, 0.9), shininess=25.0),
+    )
+    path = tmp_path / "f32.exr"
+    ds.write_image(path, np.asarray(ds.render(ds.cast(truth, jnp.float32))))
+    start = ds.Scene(
+        viewport=ds.Viewport(96, 96),
+        lights=[ds.Light(position=(1, 1, 1, 0))],
+        material=ds.Material(diffuse=0.6, specular=0.6, shininess=15.0),
+    )
+    free = "material.diffuse,material.specular,material.shininess"
+    r = ds.fit((start, ds.read_image(path)), free)
+    assert r.status == "successful" and r.noise_source == "the data's floor"
+    want = np.concatenate([[0.5, 0.4, 0.3], [0.9] * 3, [25.0]])
+    z = np.abs(r.values - want) / r.errors
+    assert np.all(z < 3), z
+
+
+def test_a_start_on_a_flat_region_does_not_end_confidently_wrong():
+    """The issue's case: the lecture's smooth-shaded sphere (its highlight vertices
+    saturate, so the clamp breaks the closed form) from shininess 1e30 (the highlight a
+    single point, the gradient in shininess 0). The scan restart finds the highlight,
+    and its result, though the closed form does not hold there, is finished by the
+    plain solve: the fit recovers the truth instead of stopping with a wrong diffuse."""
+    view = ds.Viewport(96, 96)
+    image = np.asarray(ds.render(ds.lecture_scene(viewport=view)))
+    start = ds.lecture_scene(
+        viewport=view, material=ds.Material(diffuse=0.5, specular=1.0, shininess=1e30)
+    )
+    r = ds.fit((start, image), "material.diffuse,material.specular,material.shininess")
+    assert r.status == "successful" and r.misfit is False
+    assert r.params["material.shininess"] == pytest.approx(25.0, rel=1e-6)
+    assert np.allclose(r.params["material.diffuse"], 0.5, rtol=1e-6)

@@ -246,8 +246,11 @@ def test_json_round_trip(tmp_path, channels):
         ({"geometry": {"type": "cube"}}, r"geometry.type must be one of"),
         ({"viewport": {"width": -3}}, r"viewport: Viewport.width must be an integer"),
         ({"lights": {"position": [0, 0, 1, 0]}}, r"lights: expected a list"),
-        ({"material": {"diffuse": "red"}}, r"material: Material.diffuse must be numeric"),
-        ({"material": {"diffuse": [1, "a", 0]}}, r"material: Material.diffuse must be numeric"),
+        ({"material": {"diffuse": "red"}}, r'material.diffuse: expected a number .*got "red"'),
+        (
+            {"material": {"diffuse": [1, "a", 0]}},
+            r'material.diffuse: expected a number or a list of numbers, got \[1, "a", 0\]',
+        ),
     ],
 )
 def test_bad_json(d, match):
