@@ -28,6 +28,12 @@ def _whole(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
 
 
+def _size(text: str) -> int:
+    from diffshade.cli import size  # noqa: PLC0415
+
+    return size(text)
+
+
 def parser() -> argparse.ArgumentParser:
     from ._presets import PRESETS  # noqa: PLC0415
 
@@ -52,6 +58,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=_whole, default=64, metavar="PX", help="image size (default 64)")
     p.add_argument("--resume", action="store_true", help="complete or repair a dataset in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--max-memory",
+        type=_size,
+        default=None,
+        metavar="SIZE",
+        help="refuse renders estimated to need more memory than this (default: half of the "
+        "available memory)",
+    )
     return p
 
 
@@ -68,6 +82,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         p.error(str(e))
     set_cpu_flags()
+    if args.max_memory is not None:
+        from diffshade import set_max_memory  # noqa: PLC0415
+
+        set_max_memory(args.max_memory)
     try:
         summary = generate(
             args.out,

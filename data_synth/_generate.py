@@ -26,6 +26,8 @@ import numpy as np
 
 import diffshade as ds
 from diffshade._lock import locked_folder
+from diffshade._memory import check as check_memory
+from diffshade._memory import render_bytes
 from diffshade._progress import Progress
 
 from ._manifest import (
@@ -231,6 +233,7 @@ def generate(
     ``diffshade._lock.InUseError`` while another run holds the folder's lock.
     """
     settings = make_settings(n, seed, preset, noise, bits, size)
+    check_memory(f"samples of {size}x{size}", render_bytes(size, size, 4))
     root = Path(out)
     if root.exists() and not root.is_dir():
         raise DatasetError(f"{root}: exists and is not a folder")

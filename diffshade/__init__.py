@@ -28,6 +28,9 @@ from ._io import scene_to_dict as scene_to_dict
 from ._io import to_8bit as to_8bit
 from ._io import write_image as write_image
 from ._lighting import Terms as Terms
+from ._memory import MemoryLimitError as MemoryLimitError
+from ._memory import max_memory as max_memory
+from ._memory import set_max_memory as set_max_memory
 from ._mesh import GlutSphere as GlutSphere
 from ._mesh import Icosphere as Icosphere
 from ._mesh import Mesh as Mesh

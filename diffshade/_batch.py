@@ -47,6 +47,8 @@ from ._fit import (
     closed_form_colors,
     default_solver,
 )
+from ._memory import check as check_memory
+from ._memory import fit_bytes
 from ._params import BOUNDARY_OFFSET, Param, initial, param, put, resolve
 from ._problem import _natural, _Problem, _residuals, _sum_of_squares, _View
 from ._report import _rtol, _target_eps, report, rounding_floor, summarize
@@ -380,6 +382,12 @@ def fit_batch(
         targets.append(t)
         weights.append(sqrt_w)
     solver = default_solver(dtype) if solver is None else solver
+    per_item = sum(int(np.prod(t.shape[1:])) for t in targets)
+    rows = _bucket(B * starts, 1)
+    check_memory(
+        f"a batch of {B * starts} fits of {per_item} residuals",
+        fit_bytes(per_item, sum(q.size for q in params), jnp.dtype(dtype).itemsize, rows),
+    )
     problem = _Problem(
         views=tuple(templates),
         params=params,

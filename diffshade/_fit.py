@@ -42,6 +42,8 @@ import numpy as np
 import optimistix as optx
 
 from ._engine import _precision, _solve
+from ._memory import check as check_memory
+from ._memory import fit_bytes
 from ._params import (
     Param,
     bilinear_pairs,
@@ -285,6 +287,11 @@ def fit(
     use_separable = bool(closed_form_colors(params, separable))
     colors = closed_form_colors(params, "auto")  # also for the shininess scan
     prepared = [_prepare_view(k, v, dtype, exclude_saturated, srgb) for k, v in enumerate(views)]
+    residuals = sum(int(np.size(p[0].target)) for p in prepared)
+    check_memory(
+        f"a fit of {residuals} residuals",
+        fit_bytes(residuals, sum(q.size for q in params), jnp.dtype(dtype).itemsize),
+    )
     problem = _Problem(
         views=tuple(p[0] for p in prepared),
         params=params,

@@ -17,6 +17,8 @@ from jaxtyping import Array, Float
 
 from ._geometry import Fragments, MeshFragments, mesh_fragments, sphere_fragments
 from ._lighting import Terms, channel, color_sum, combine, lighting_terms, vertex_colors
+from ._memory import check as check_memory
+from ._memory import render_bytes
 from ._safe import Vec3
 from ._scene import Material, Scene, Sphere
 
@@ -35,6 +37,8 @@ def fragments(scene: Scene) -> Fragments:
     material or lights.
     """
     _require_scene(scene)
+    h, w = scene.viewport.height, scene.viewport.width
+    check_memory(f"a {w}x{h} render", render_bytes(h, w, jnp.dtype(scene.dtype).itemsize))
     if isinstance(scene.geometry, Sphere):
         return _sphere_fragments(scene)
     if hasattr(scene.geometry, "mesh"):

@@ -27,6 +27,16 @@ def positive_float(text: str) -> float:
     return v
 
 
+def size(text: str) -> int:
+    """An option's value: a memory size such as 4G or 512M."""
+    from ._memory import parse_size  # noqa: PLC0415
+
+    try:
+        return parse_size(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix("max_memory: ")) from None
+
+
 def count(text: str) -> int:
     """An option's value: a whole number >= 1 (at most 10^9)."""
     try:
@@ -387,6 +397,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--starts", type=count, default=1, help="starts per item (multi-start)")
     b.add_argument("--chunk", type=count, default=256, help="items per batch")
     b.set_defaults(run=_fit_batch)
+    for command in (r, f, b):
+        command.add_argument(
+            "--max-memory",
+            type=size,
+            default=None,
+            metavar="SIZE",
+            help="refuse work estimated to need more memory than this (e.g. 4G; default: "
+            "half of the available memory)",
+        )
     d = sub.add_parser("demo", help="render the lecture's sphere (no arguments needed)")
     d.add_argument("--out", default=".", help="folder for the images (default: here)")
     d.set_defaults(run=_demo)
@@ -406,6 +425,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(e.code or 0)
     set_cpu_flags()
     try:
+        if getattr(args, "max_memory", None) is not None:
+            from ._memory import set_max_memory  # noqa: PLC0415
+
+            set_max_memory(args.max_memory)
         status = args.run(args)
     except KeyboardInterrupt:
         print(f"diffshade {args.command}: interrupted", file=sys.stderr)

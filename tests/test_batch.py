@@ -205,7 +205,8 @@ def test_fit_batch_command_writes_json_lines_and_resumes(tmp_path):
     r = run_cli(*cmd, cwd=tmp_path, env=env)
     assert r.returncode == 0, r.stderr
     assert "fit-batch 5/5" in r.stderr  # the progress bar
-    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    head, *lines = [json.loads(line) for line in out.read_text().splitlines()]
+    assert head["format"] == "diffshade/fit-batch/1"  # the run's header, then the items
     assert [line["id"] for line in lines] == [s.id for s in data_synth.load(data)]
     truth = {s.id: s.truth for s in data_synth.load(data)}
     for line in lines:
@@ -227,9 +228,9 @@ def test_fit_batch_command_writes_json_lines_and_resumes(tmp_path):
         )
     # An interrupted run: two results and half a line. The rerun skips the finished items.
     text = out.read_text().splitlines()
-    out.write_text("\n".join(text[:2]) + "\n" + text[2][:20])
+    out.write_text("\n".join(text[:3]) + "\n" + text[3][:20])
     r = run_cli(*cmd, cwd=tmp_path, env=env)
     assert r.returncode == 0, r.stderr
     assert "2 already done" in r.stderr
-    again = [json.loads(line) for line in out.read_text().splitlines() if line.endswith("}")]
+    again = [json.loads(line) for line in out.read_text().splitlines()[1:]]
     assert sorted(line["id"] for line in again) == sorted(truth)

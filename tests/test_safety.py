@@ -376,3 +376,64 @@ def test_a_start_on_a_flat_region_does_not_end_confidently_wrong():
     assert r.status == "successful" and r.misfit is False
     assert r.params["material.shininess"] == pytest.approx(25.0, rel=1e-6)
     assert np.allclose(r.params["material.diffuse"], 0.5, rtol=1e-6)
+
+
+# ------------------------------------------------------------------ memory
+
+
+@pytest.fixture
+def small_limit():
+    ds.set_max_memory("300M")
+    yield
+    ds.set_max_memory(None)
+
+
+def test_work_over_the_memory_limit_is_refused_before_it_starts(small_limit, tmp_path):
+    big = ds.Scene(viewport=ds.Viewport(8192, 8192))
+    with pytest.raises(ds.MemoryLimitError, match=r"8192x8192 render: needs about .* 300.0 MiB"):
+        ds.render(big)
+    ds.render(ds.Scene(viewport=ds.Viewport(64, 64)))  # small work still runs
+    s = ds.Scene(viewport=ds.Viewport(1024, 1024))
+    image = np.zeros((1024, 1024, 3))
+    ds.set_max_memory("500M")
+    with pytest.raises(ds.MemoryLimitError, match="a fit of .* residuals"):
+        ds.fit((s, image), "material.diffuse,material.specular,material.shininess")
+    with pytest.raises(ValueError, match="max_memory: expected a size"):
+        ds.set_max_memory("lots")
+
+
+def test_the_commands_take_max_memory(tmp_path, capsys):
+    ds.save_scene(ds.Scene(viewport=ds.Viewport(8192, 8192)), tmp_path / "big.json")
+    code = cli_main(
+        [
+            "render",
+            str(tmp_path / "big.json"),
+            "-o",
+            str(tmp_path / "x.exr"),
+            "--max-memory",
+            "300M",
+        ]
+    )
+    assert code == 2 and "memory limit of 300.0 MiB" in one_line(capsys.readouterr().err)
+    assert not (tmp_path / "x.exr").exists()
+    ds.set_max_memory(None)
+    assert cli_main(["render", "x.json", "-o", "y.exr", "--max-memory", "0.1K"]) == 2
+    assert "--max-memory" in one_line(capsys.readouterr().err)
+    code = synth_main(
+        [
+            "--n",
+            "1",
+            "--seed",
+            "0",
+            "--out",
+            str(tmp_path / "D"),
+            "--size",
+            "4096",
+            "--max-memory",
+            "300M",
+            "--quiet",
+        ]
+    )
+    assert code == 2 and "memory limit" in one_line(capsys.readouterr().err)
+    assert not (tmp_path / "D").exists()
+    ds.set_max_memory(None)
