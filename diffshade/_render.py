@@ -7,6 +7,7 @@ runs the lighting equation on them and is the hot, differentiated path;
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import equinox as eqx
@@ -18,9 +19,9 @@ from jaxtyping import Array, Float
 from ._geometry import Fragments, MeshFragments, mesh_fragments, sphere_fragments
 from ._lighting import Terms, channel, color_sum, combine, lighting_terms, vertex_colors
 from ._memory import check as check_memory
-from ._memory import render_bytes
+from ._memory import max_memory, render_bytes
 from ._safe import Vec3
-from ._scene import Material, Scene, Sphere
+from ._scene import Frustum, Material, Ortho, Perspective, Scene, Sphere, Viewport
 
 
 def _require_scene(scene: Any) -> None:
@@ -203,9 +204,71 @@ def render(scene: Scene, *, terms: bool = False) -> Any:
     Row 0 is the top of the image; uncovered pixels hold the clear color.
     Differentiable with respect to every numeric leaf of the scene (camera and
     geometry leaves get zero gradients). ``terms=True`` also returns the
-    per-term images (see :func:`shade`).
+    per-term images (see :func:`shade`). A render whose estimated memory exceeds the
+    limit (``ds.set_max_memory``) is made in bands of rows that fit it, where the
+    projection is concrete (each band is the same camera with its window cut to those
+    rows: the pixel centres, and so the image, agree to rounding).
     """
-    return shade(scene, fragments(scene), terms=terms)
+    _require_scene(scene)
+    h = scene.viewport.height
+    itemsize = jnp.dtype(scene.dtype).itemsize
+    rows = _band_rows(scene, itemsize)
+    if rows is None or rows >= h:
+        return shade(scene, fragments(scene), terms=terms)
+    parts = [
+        shade(band, fragments(band), terms=terms)
+        for band in (_band(scene, r0, min(r0 + rows, h)) for r0 in range(0, h, rows))
+    ]
+    if not terms:
+        return jnp.concatenate(parts, axis=0)
+    return jnp.concatenate([p[0] for p in parts], axis=0), jax.tree.map(
+        lambda *xs: jnp.concatenate(xs, axis=0), *[p[1] for p in parts]
+    )
+
+
+def _band_rows(scene: Scene, itemsize: int) -> int | None:
+    """Rows per band for a render over the memory limit (None: within it, or a camera
+    that cannot be cut); too little memory even for one row is the limit's error."""
+    h, w = scene.viewport.height, scene.viewport.width
+    limit = max_memory()
+    if render_bytes(h, w, itemsize) <= limit:
+        return None
+    proj = scene.projection
+    if not isinstance(proj, Ortho | Frustum | Perspective) or not all(
+        _concrete(getattr(proj, k)) for k in proj.keys
+    ):
+        return None
+    image = h * w * (scene.shape[2] + 1) * itemsize  # the output, held whole
+    per_row = render_bytes(1, w, itemsize) - render_bytes(0, w, itemsize)
+    rows = int((limit - render_bytes(0, w, itemsize) - image) // max(per_row, 1))
+    if rows < 1:
+        check_memory(f"a {w}x{h} render", render_bytes(h, w, itemsize))
+    return rows
+
+
+def _concrete(x: Any) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _band(scene: Scene, r0: int, r1: int) -> Scene:
+    """The scene's camera cut to rows ``r0:r1`` (row 0 at the top)."""
+    proj = scene.projection
+    if isinstance(proj, Perspective):
+        top = float(proj.near) * math.tan(math.radians(float(proj.fovy)) / 2)
+        right = top * float(proj.aspect)
+        proj = Frustum(-right, right, -top, top, proj.near, proj.far)
+    h = scene.viewport.height
+    top, bottom = float(proj.top), float(proj.bottom)
+    cut = type(proj)(
+        proj.left,
+        proj.right,
+        top - (top - bottom) * r1 / h,
+        top - (top - bottom) * r0 / h,
+        proj.near,
+        proj.far,
+    )
+    view = Viewport(scene.viewport.width, r1 - r0)
+    return eqx.tree_at(lambda s: (s.viewport, s.projection), scene, (view, cut))
 
 
 @eqx.filter_jit

@@ -437,3 +437,31 @@ def test_the_commands_take_max_memory(tmp_path, capsys):
     assert code == 2 and "memory limit" in one_line(capsys.readouterr().err)
     assert not (tmp_path / "D").exists()
     ds.set_max_memory(None)
+
+
+@pytest.mark.parametrize("case", ["sphere", "mesh", "perspective"])
+def test_a_render_over_the_limit_is_made_in_bands_that_fit(case):
+    """Bands of rows, each the camera cut to its rows: the image equals the whole render
+    (measured: bit for bit, for the sphere, a mesh and a perspective camera)."""
+    from diffshade import _memory, _render
+
+    kw = dict(
+        viewport=ds.Viewport(120, 97),
+        geometry=ds.GlutSphere(20, 16) if case == "mesh" else ds.Sphere(),
+        lights=[ds.Light(position=(1, 1, 1, 0))],
+        material=ds.Material(specular=0.5, shininess=20.0),
+    )
+    if case == "perspective":
+        kw["projection"] = ds.Perspective(40.0, 1.2, 1.0, 10.0)
+        kw["modelview"] = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, -4], [0, 0, 0, 1]]
+    scene = ds.Scene(**kw)
+    whole = np.asarray(ds.render(scene))
+    per_row = _memory.render_bytes(1, 120, 8) - _memory.render_bytes(0, 120, 8)
+    ds.set_max_memory(_memory.render_bytes(0, 120, 8) + 120 * 97 * 4 * 8 + 30 * per_row)
+    try:
+        rows = _render._band_rows(scene, 8)
+        assert rows is not None and 1 <= rows < 97
+        banded = np.asarray(ds.render(scene))
+    finally:
+        ds.set_max_memory(None)
+    np.testing.assert_allclose(banded, whole, rtol=0, atol=1e-12)
