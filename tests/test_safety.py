@@ -442,7 +442,9 @@ def test_the_commands_take_max_memory(tmp_path, capsys):
 @pytest.mark.parametrize("case", ["sphere", "mesh", "perspective"])
 def test_a_render_over_the_limit_is_made_in_bands_that_fit(case):
     """Bands of rows, each the camera cut to its rows: the image equals the whole render
-    (measured: bit for bit, for the sphere, a mesh and a perspective camera)."""
+    to rounding of the pixel centres (measured at 300x257 in 40-row bands: 1.2e-13 on
+    the sphere, 1e-14 with a perspective camera, bit for bit on a mesh; no coverage
+    changes). The bound 1e-12 is about 10x the measured."""
     from diffshade import _memory, _render
 
     kw = dict(
