@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         make_settings(args.n, args.seed, args.preset, args.noise, args.bits, args.size)
     except ValueError as e:
         p.error(str(e))
-    set_cpu_flags()
+    set_cpu_flags(warn=False)  # called from Python after JAX started: nothing to set
     if args.max_memory is not None:
         from diffshade import set_max_memory  # noqa: PLC0415
 

@@ -258,6 +258,14 @@ def fit(
     """
     views = _as_views(views)
     check_options(noise, max_steps, tolerance)
+    if separable not in ("auto", True, False):
+        raise ValueError(f"separable: expected 'auto', True or False, got {separable!r}")
+    if (
+        isinstance(coarse_to_fine, bool)
+        or not isinstance(coarse_to_fine, int)
+        or coarse_to_fine < 0
+    ):
+        raise ValueError(f"coarse_to_fine: expected a whole number >= 0, got {coarse_to_fine!r}")
     if coarse_to_fine:
         return _coarse_to_fine(
             views,

@@ -362,6 +362,8 @@ def write_image(path: str | os.PathLike, image: Any, scene: Scene | None = None)
     ``scene``, if given, is stored in an EXR header as ``diffshade:scene``. The
     EXR ``DateTime`` attribute is fixed, so equal images give equal bytes.
     """
+    if not isinstance(path, str | os.PathLike):
+        raise ImageFileError(f"image path: expected a file path, got {type(path).__name__}")
     path = Path(path)
     ext = path.suffix.lower()
     if ext not in IMAGE_FORMATS:
@@ -409,6 +411,8 @@ def write_image(path: str | os.PathLike, image: Any, scene: Scene | None = None)
 
 
 def _open(path: str | os.PathLike) -> Any:
+    if not isinstance(path, str | os.PathLike):
+        raise ImageFileError(f"image path: expected a file path, got {type(path).__name__}")
     path = Path(path)
     if not path.exists():
         raise MissingImageError(2, "image file not found", str(path))

@@ -16,15 +16,18 @@ import warnings
 CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=-reduce",)
 
 
-def set_cpu_flags() -> bool:
+def set_cpu_flags(warn: bool = True) -> bool:
     """Add :data:`CPU_FLAGS` to ``XLA_FLAGS`` (leaving any flag the user set alone).
 
-    Call it before the first JAX computation; returns False, with a warning, if
-    JAX's backends are already running (the flags would have no effect).
+    Call it before the first JAX computation; returns False, with a warning (unless
+    ``warn`` is False), if JAX's backends are already running (the flags would have no
+    effect).
     """
     from jax._src import xla_bridge  # noqa: PLC0415
 
     if xla_bridge.backends_are_initialized():
+        if not warn:
+            return False
         warnings.warn(
             "diffshade.set_cpu_flags: JAX has already started, so XLA_FLAGS cannot change now; "
             "call it before the first computation",

@@ -423,7 +423,7 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help (0) or a usage error (2, already printed)
         return int(e.code or 0)
-    set_cpu_flags()
+    set_cpu_flags(warn=False)  # called from Python after JAX started: nothing to set
     try:
         if getattr(args, "max_memory", None) is not None:
             from ._memory import set_max_memory  # noqa: PLC0415

@@ -202,7 +202,7 @@ def files(tmp_path_factory):
 
 
 @seed(2)
-@settings(parent=fuzz, max_examples=max(EXAMPLES // 4, 20))
+@fuzz
 @given(st.lists(st.sampled_from(WORDS), max_size=8))
 def test_random_command_lines_end_with_one_line_and_a_known_status(files, capsys, argv):
     cwd = os.getcwd()
@@ -233,7 +233,7 @@ def small_dataset(tmp_path_factory):
 
 
 @seed(3)
-@settings(parent=fuzz, max_examples=max(EXAMPLES // 4, 20))
+@fuzz
 @given(st.data())
 def test_a_corrupted_byte_gives_a_clear_error(small_dataset, tmp_path_factory, data):
     which = data.draw(st.sampled_from(["manifest.json", "s000000/v0.exr", "s000000/v0.json"]))
@@ -259,3 +259,40 @@ def test_a_corrupted_byte_gives_a_clear_error(small_dataset, tmp_path_factory, d
     # A byte whose change the loader cannot see (JSON whitespace, say) must still load
     # to the same content.
     assert which == "manifest.json" or which.endswith(".json")
+
+
+# ------------------------------------------------------------------ Python API
+
+FREE_CHOICES = st.one_of(
+    st.sampled_from(["material.diffuse", "material.diffuse,material.shininess", "", ","]),
+    st.text(max_size=12),
+    st.none(),
+    st.integers(),
+    st.lists(st.sampled_from(["material.diffuse", "material.bogus", 3, None]), max_size=3),
+)
+ODD_NUMBERS = st.one_of(
+    st.none(),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.integers(-3, 3),
+    st.text(max_size=3),
+)
+
+
+@seed(4)
+@fuzz
+@given(
+    free=FREE_CHOICES,
+    shape=st.sampled_from([(8, 8, 1), (8, 8), (8, 8, 3), (7, 8, 1), (8,), ()]),
+    noise=ODD_NUMBERS,
+    max_steps=ODD_NUMBERS,
+    separable=st.sampled_from(["auto", True, False, "maybe", None]),
+)
+def test_bad_arguments_to_fit_are_value_errors(free, shape, noise, max_steps, separable):
+    scene = ds.Scene(viewport=ds.Viewport(8, 8), channels="mono")
+    image = np.full(shape, 0.3)
+    try:
+        r = ds.fit((scene, image), free, noise=noise, max_steps=max_steps, separable=separable)
+    except ValueError as e:
+        assert str(e)
+        return
+    assert isinstance(r, ds.FitResult)

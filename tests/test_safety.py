@@ -239,6 +239,14 @@ def test_the_python_api_validates_the_same_options():
         ds.fit_batch([(s, image[:0][None][:0])], "material.diffuse")
     with pytest.raises(ValueError, match="views"):
         ds.fit(None, "material.diffuse")
+    with pytest.raises(ValueError, match="coarse_to_fine"):
+        ds.fit((s, image), "material.diffuse", coarse_to_fine=-1)
+    with pytest.raises(ValueError, match="separable"):
+        ds.fit((s, image), "material.diffuse", separable="maybe")
+    with pytest.raises(ValueError, match="image path"):
+        ds.read_image(None)
+    with pytest.raises(ValueError, match="image path"):
+        ds.write_image(None, image)
 
 
 # ---------------------------------------------------- no information, exit status
