@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import time
 from pathlib import Path
 
 _LIMIT: int | None = None
@@ -51,9 +52,23 @@ def _read_int(path: str) -> int | None:
     return int(text) if text.isdigit() else None
 
 
+_READ: tuple[float, int] | None = None  # (when, bytes): reused for a second
+_REREAD_SECONDS = 1.0
+
+
 def available() -> int:
     """The memory this process can still use: the smaller of ``MemAvailable`` and the
-    cgroup's remaining allowance (cgroup v2 or v1), in bytes."""
+    cgroup's remaining allowance (cgroup v2 or v1), in bytes. Read at most once a second
+    (reading costs about 0.2 ms, a small render about 1 ms)."""
+    global _READ
+    now = time.monotonic()
+    if _READ is not None and now - _READ[0] < _REREAD_SECONDS:
+        return _READ[1]
+    _READ = (now, _available())
+    return _READ[1]
+
+
+def _available() -> int:
     candidates = []
     try:
         for line in Path("/proc/meminfo").read_text().splitlines():
