@@ -39,7 +39,7 @@ from ._engine import (
     to_solved,
 )
 from ._fit import (
-    View,
+    _as_views,
     _CompileClock,
     _prepare,
     check_count,
@@ -307,24 +307,7 @@ def fit_batch(
       it continue, compacted, in a second round (see the module docstring and
       :data:`ROUND_STEPS`).
     """
-    if isinstance(views, View) or (
-        isinstance(views, tuple) and len(views) in (2, 3) and isinstance(views[0], Scene)
-    ):
-        views = [views]
-    if not isinstance(views, list | tuple):
-        raise ValueError(
-            f"views: expected a list of (scene, images) pairs, got {type(views).__name__}"
-        )
-    for k, v in enumerate(views):
-        if not isinstance(v, View) and not (
-            isinstance(v, tuple | list) and len(v) in (2, 3) and isinstance(v[0], Scene)
-        ):
-            raise ValueError(
-                f"views[{k}]: expected (scene, images) or View, got {type(v).__name__}"
-            )
-    views = [v if isinstance(v, View) else View(*v) for v in views]
-    if not views:
-        raise ValueError("views: at least one (scene, images) pair is needed")
+    views = _as_views(views)
     check_options(noise, max_steps, tolerance)
     check_count("starts", starts)
     check_count("round_steps", round_steps)
@@ -383,10 +366,11 @@ def fit_batch(
         weights.append(sqrt_w)
     solver = default_solver(dtype) if solver is None else solver
     per_item = sum(int(np.prod(t.shape[1:])) for t in targets)
-    rows = _bucket(B * starts, 1)
     check_memory(
         f"a batch of {B * starts} fits of {per_item} residuals",
-        fit_bytes(per_item, sum(q.size for q in params), jnp.dtype(dtype).itemsize, rows),
+        fit_bytes(
+            per_item, sum(q.size for q in params), jnp.dtype(dtype).itemsize, _bucket(B * starts, 1)
+        ),
     )
     problem = _Problem(
         views=tuple(templates),
@@ -489,7 +473,6 @@ def fit_batch(
         params=params,
         separable=use_separable,
         noise=noise,
-        quantum=quantum,
         floor=floor,
         tolerance=tolerance,
         target_eps=_target_eps(problem),

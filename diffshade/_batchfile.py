@@ -97,13 +97,12 @@ class Output:
                 f"--out {self.path}: written by another run ({'; '.join(differ)}); it is "
                 "left as it is: choose another file, or rerun with that run's settings"
             )
-        if not data.endswith(b"\n"):  # a line cut short by an interrupted run: redone
-            keep = data.rfind(b"\n") + 1
-            self.file.truncate(keep)
-            data = data[:keep]
-            rest = data.partition(b"\n")[2]
+        lines = rest.split(b"\n")
+        partial = lines.pop()  # empty where the file ends with a newline
+        if partial:  # a line cut short by an interrupted run: cut, and its item redone
+            self.file.truncate(len(data) - len(partial))
         done = set()
-        for line in rest.splitlines():
+        for line in lines:
             try:
                 item = json.loads(line)
                 done.add(item["id"])

@@ -120,13 +120,6 @@ def restart_helps(
     return np.where(valid, scan < end * (1 - 1e-6), ~near)
 
 
-def _above_floor(runner: Runner, rows: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """The rows whose fit at ``theta`` leaves residuals above the data's floor (twice its
-    RMS): only there can a restart find a better fit. A fit at the floor explains the
-    images to their rounding, and the scan would cost more than the solve."""
-    return rows[~(runner.rss(rows, theta) <= 4.0 * runner.floor_rss(rows))]
-
-
 def _scan_restart(runner: Runner, solve: Any, u0: np.ndarray, out: tuple) -> None:
     """The shininess-scan restart, after a separable or a plain ``solve`` alike (``solve``
     returns theta, code, steps and validity for rows): for the rows above the floor where
@@ -136,7 +129,12 @@ def _scan_restart(runner: Runner, solve: Any, u0: np.ndarray, out: tuple) -> Non
     theta, code, steps, valid = out
     if shininess_index(runner.params) is None or not runner.scans:
         return
-    open_ = _above_floor(runner, np.arange(len(u0)), theta)
+    # Only where the fit leaves residuals above the data's floor (twice its RMS) can a
+    # restart find a better fit: a fit at the floor explains the images to their
+    # rounding, and the scan would cost more than the solve.
+    rows = np.arange(len(u0))
+    rss = runner.rss(rows, theta)
+    open_ = rows[~(rss <= 4.0 * runner.floor_rss(rows))]
     if not open_.size:
         return
     restart, found, scan, end = runner.scan(open_, u0[open_], theta[open_])
@@ -148,7 +146,7 @@ def _scan_restart(runner: Runner, solve: Any, u0: np.ndarray, out: tuple) -> Non
     steps[todo] += st2
     # Keep the restart where it fits better (its residuals as clamped, valid or not: an
     # invalid one is then finished by the plain solve), or where only it is valid.
-    lower = runner.rss(todo, th2) < runner.rss(todo, theta[todo])
+    lower = runner.rss(todo, th2) < rss[todo]
     better = lower | (v2 & ~valid[todo])
     keep = todo[better]
     theta[keep], code[keep], valid[keep] = th2[better], c2[better], v2[better]

@@ -334,7 +334,6 @@ def fit(
         params=params,
         separable=use_separable,
         noise=noise,
-        quantum=quantum,
         floor=floor,
         tolerance=tolerance,
         target_eps=_target_eps(problem),

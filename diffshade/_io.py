@@ -35,8 +35,7 @@ from ._scene import (
 
 SCENE_ATTRIBUTE = "diffshade:scene"
 MAX_SCENE_BYTES = 16 << 20  # a scene file larger than this is refused unread
-# Keys of projections and geometries whose values are numbers.
-NUMERIC_KEYS = ("left", "right", "bottom", "top", "near", "far", "fovy", "aspect", "radius")
+TEXT_KEYS = ("path",)  # the keys of projections and geometries whose values are not numbers
 IMAGE_FORMATS = (".exr", ".png")
 
 
@@ -83,14 +82,19 @@ def _is_number(v: Any) -> bool:
 
 
 def _numbers(where: str, d: dict, keys: tuple[str, ...], nullable: tuple[str, ...] = ()) -> None:
-    """The values of ``keys`` in ``d`` are JSON numbers or lists of numbers (a string
-    such as "25" is not a number; null is allowed only for ``nullable`` keys)."""
+    """The values of ``keys`` in ``d`` are JSON numbers or (nested) lists of numbers (a
+    string such as "25" is not a number; null is allowed only for ``nullable`` keys)."""
+
+    def numeric(v: Any) -> bool:
+        if isinstance(v, list):
+            return bool(v) and all(numeric(x) for x in v)
+        return _is_number(v)
+
     for key in keys:
         if key not in d or (d[key] is None and key in nullable):
             continue
         v = d[key]
-        items = v if isinstance(v, list) else [v]
-        if not items or not all(_is_number(x) for x in items):
+        if not numeric(v):
             raise ValueError(
                 f"{where}.{key}: expected a number or a list of numbers, got {_show(v)}"
             )
@@ -117,7 +121,7 @@ def _tagged(where: str, d: Any, kinds: dict[str, type], default: str) -> Any:
         raise ValueError(f"{where}.type must be one of {', '.join(kinds)}; got {kind!r}")
     cls = kinds[kind]
     _check_keys(where, d, ("type", *cls.keys))
-    _numbers(where, d, tuple(k for k in cls.keys if k in NUMERIC_KEYS))
+    _numbers(where, d, tuple(k for k in cls.keys if k not in TEXT_KEYS))
     return _build(where, cls, d)
 
 
@@ -137,11 +141,8 @@ def scene_from_dict(d: dict) -> Scene:
     if "projection" in d:
         kw["projection"] = _tagged("projection", d["projection"], PROJECTIONS, "ortho")
     if "modelview" in d:
-        mv = d["modelview"]
-        rows = mv if isinstance(mv, list) and all(isinstance(r, list) for r in mv) else [mv]
-        for r in rows:
-            _numbers("scene", {"modelview": r}, ("modelview",))
-        kw["modelview"] = mv
+        _numbers("scene", d, ("modelview",))
+        kw["modelview"] = d["modelview"]
     if "clear_color" in d:
         _numbers("scene", d, ("clear_color",))
         kw["clear_color"] = d["clear_color"]

@@ -171,7 +171,7 @@ def summarize(theta: jax.Array, problem: _Problem) -> Summary:
     k = 0
     for v in problem.views:
         rows, c = v.target.shape
-        z = jnp.where(ok[k : k + rows * c], r[k : k + rows * c] - mean, 0).reshape(rows, c)
+        z = (r[k : k + rows * c] - mean).reshape(rows, c)
         on = ok[k : k + rows * c].reshape(rows, c)
         k += rows * c
         nb = neighbours(v.frags.pixels, v.scene.viewport.height, v.scene.viewport.width)
@@ -192,22 +192,22 @@ def uncertainty(
     Vt: np.ndarray,
     scale: np.ndarray,
     sigma: np.ndarray,
-    sigma_id: np.ndarray,
     tolerance: float,
     target_eps: float,
 ) -> dict:
     """Standard errors, correlations and undetermined groups of G items at once, from
     the singular values ``s`` ``(G, k)`` and right singular vectors ``Vt`` ``(G, k, k)``
     of each item's Jacobian with columns scaled by ``scale`` ``(G, k)`` (the parameters'
-    sizes); ``owners`` names the parameter of each of the k columns. A direction is
-    undetermined when it is numerically singular, or when ``sigma_id / s > tolerance``
-    (its relative standard error exceeds the tolerance at the identification noise
-    level); its parameters get an infinite standard error."""
+    sizes); ``owners`` names the parameter of each of the k columns; ``sigma`` the noise
+    per item (never below the data's floor, hence never below the quantization). A
+    direction is undetermined when it is numerically singular, or when ``sigma / s >
+    tolerance`` (its relative standard error exceeds the tolerance); its parameters get
+    an infinite standard error."""
     G, k = s.shape
     smax = s[:, :1] if k else np.zeros((G, 1))
     eps = np.finfo(np.float64).eps
     singular = (s <= smax * max(1e3 * eps, 10 * target_eps)) | (smax <= 0)
-    uncertain = sigma_id[:, None] / np.maximum(s, 1e-300) > tolerance
+    uncertain = sigma[:, None] / np.maximum(s, 1e-300) > tolerance
     bad = singular | uncertain
     inv = np.divide(1.0, s * s, out=np.zeros_like(s), where=~bad & (s > 0))
     with np.errstate(over="ignore", invalid="ignore"):  # a fit that ran off to huge values
@@ -295,7 +295,6 @@ def report(
     params: tuple[Param, ...],
     separable: bool,
     noise: float | None,
-    quantum: float,
     floor: float,
     tolerance: float,
     target_eps: float,
@@ -339,7 +338,6 @@ def report(
         estimate = np.where(n > 0, np.sqrt(rss / dof), 0.0)
         sigma = np.maximum(estimate, floor)
         sources = ["residuals" if e >= floor else "the data's floor" for e in estimate]
-    sigma_id = np.maximum(sigma, quantum)  # for identifiability: never below the quantization
     scale = np.maximum(np.abs(theta), 1e-3)
     Rs = np.asarray(summary.R, dtype=np.float64) * scale[:, None, :]
     owners_all = [q.name for q in params for _ in q.components]
@@ -366,9 +364,7 @@ def report(
         s[empty] = 0.0
         Vt[empty] = np.eye(k)
         owners = [owners_all[j] for j in cols]
-        u = uncertainty(
-            owners, s, Vt, scale[idx][:, cols], sigma[idx], sigma_id[idx], tolerance, target_eps
-        )
+        u = uncertainty(owners, s, Vt, scale[idx][:, cols], sigma[idx], tolerance, target_eps)
         err[np.ix_(idx, cols)] = u["errors"]
         cov[np.ix_(idx, cols, cols)] = u["covariance"]
         corr[np.ix_(idx, cols, cols)] = u["correlation"]

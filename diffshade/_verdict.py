@@ -68,7 +68,8 @@ def moran_sums(z: Any, used: Any, nb: Any) -> jax.Array:
     """Moran's sums of one view's residuals: ``(n, ss, num, m, deg2)``, the samples used,
     their sum of squares, the sum of products over neighbouring pairs (right and down,
     each pair once), the number of such pairs, and the sum of the squared neighbour
-    counts. ``z``: the residuals ``(n, C)`` minus their mean; ``used``: which count,
+    counts. ``z``: the residuals ``(n, C)`` minus their mean (any value, NaN too, where
+    not used); ``used``: which count,
     ``(n, C)``; ``nb``: :func:`neighbours` (pairs are within a channel). Traceable and
     vmappable; gathers only (no scatter per item)."""
     z = jnp.asarray(z)
@@ -125,7 +126,7 @@ def moran(residuals: Sequence[np.ndarray]) -> tuple[float | None, float | None]:
     for e in images:
         h, w, c = e.shape
         used = np.isfinite(e).reshape(-1, c)
-        z = np.where(used, e.reshape(-1, c) - mean, 0.0)
+        z = e.reshape(-1, c) - mean
         sums = sums + np.asarray(moran_sums(z, used, neighbours(np.arange(h * w), h, w)))
     return moran_from_sums(sums)
 

@@ -11,6 +11,8 @@ from pathlib import Path
 
 from ._xla import set_cpu_flags
 
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_BUG = 0, 1, 2, 70
+
 
 class CommandError(Exception):
     """A user error: printed as one line, exit status 2."""
@@ -198,7 +200,7 @@ def _fit(args: argparse.Namespace) -> int:
         print(dumps(result.to_json()))
     else:
         print(result.summary())
-    return 0 if result.status == "successful" else 1
+    return EXIT_OK if result.status == "successful" else EXIT_FAILED
 
 
 def _structure_key(scene) -> str:
@@ -233,7 +235,6 @@ def _fit_batch(args: argparse.Namespace) -> int:
     import diffshade as ds  # noqa: PLC0415
     from data_synth._manifest import MANIFEST, sha256_file  # noqa: PLC0415
     from diffshade._params import START_VALUES, allowed_names, get, param  # noqa: PLC0415
-    from diffshade._report import json_value  # noqa: PLC0415
 
     from ._batchfile import Output, dumps, header  # noqa: PLC0415
     from ._params import resolve  # noqa: PLC0415
@@ -300,8 +301,6 @@ def _fit_batch(args: argparse.Namespace) -> int:
                         {
                             "id": sample.id,
                             **item,
-                            "params": {k: json_value(v) for k, v in item["params"].items()},
-                            "stderr": {k: json_value(v) for k, v in item["stderr"].items()},
                             "seconds": share,
                             "compile_seconds": result.compile_seconds,
                         }
@@ -317,7 +316,7 @@ def _fit_batch(args: argparse.Namespace) -> int:
         if out is not None:
             out.close()
     bar.close(finished, f"{len(done)} already done" if done else "")
-    return 1 if failed else 0
+    return EXIT_FAILED if failed else EXIT_OK
 
 
 class _Parser(argparse.ArgumentParser):
@@ -410,9 +409,6 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default=".", help="folder for the images (default: here)")
     d.set_defaults(run=_demo)
     return p
-
-
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_BUG = 0, 1, 2, 70
 
 
 def main(argv: list[str] | None = None) -> int:
