@@ -40,7 +40,7 @@ def child(kind: str, n: int, bits: int, unknowns: int) -> dict:
     from diffshade import _memory  # noqa: PLC0415
 
     def scene(size, **material):
-        geometry = ds.GlutSphere(20, 16) if kind == "mesh" else ds.Sphere()
+        geometry = ds.GlutSphere(1.0, 20, 16) if kind == "mesh" else ds.Sphere()
         light = ds.Light(position=(1, 1, 2, 1), linear_attenuation=0.1)
         return ds.Scene(
             viewport=ds.Viewport(size, size),

@@ -78,3 +78,12 @@ def run_cli(*args: str, cwd, env=None, timeout: int = 600) -> subprocess.Complet
         text=True,
         timeout=timeout,
     )
+
+
+def synth_dataset(root, n: int, size: int, seed: int = 0):
+    """A ``data_synth`` dataset of ``n`` samples at ``root``, made in-process."""
+    from data_synth.__main__ import main  # noqa: PLC0415
+
+    args = ["--n", str(n), "--seed", str(seed), "--out", str(root), "--size", str(size)]
+    assert main([*args, "--quiet"]) == 0
+    return root

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 import os
 
 import numpy as np
@@ -21,8 +20,9 @@ from hypothesis import strategies as st
 
 import data_synth
 import diffshade as ds
-from data_synth.__main__ import main as synth_main
 from diffshade.cli import main as cli_main
+
+from .helpers import synth_dataset
 
 EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "200"))
 fuzz = settings(
@@ -225,11 +225,7 @@ def test_random_command_lines_end_with_one_line_and_a_known_status(files, capsys
 
 @pytest.fixture(scope="module")
 def small_dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("fuzz_data") / "D"
-    assert (
-        synth_main(["--n", "1", "--seed", "0", "--out", str(root), "--size", "8", "--quiet"]) == 0
-    )
-    return root
+    return synth_dataset(tmp_path_factory.mktemp("fuzz_data") / "D", 1, 8)
 
 
 @seed(3)
@@ -254,11 +250,11 @@ def test_a_corrupted_byte_gives_a_clear_error(small_dataset, tmp_path_factory, d
     try:
         data_synth.load(copy_root)
     except ValueError as e:  # DatasetError and ImageFileError among them
-        assert str(e) and math.isfinite(len(str(e)))
+        assert str(e) and "\n" not in str(e).strip()
         return
-    # A byte whose change the loader cannot see (JSON whitespace, say) must still load
-    # to the same content.
-    assert which == "manifest.json" or which.endswith(".json")
+    # Every image and scene file has its checksum in the manifest, so only a change to
+    # the manifest itself (a digit of a truth value, say) can load without an error.
+    assert which == "manifest.json"
 
 
 # ------------------------------------------------------------------ Python API

@@ -20,6 +20,8 @@ import diffshade as ds
 from data_synth.__main__ import main as synth_main
 from diffshade.cli import main as cli_main
 
+from .helpers import synth_dataset
+
 REPO = Path(__file__).resolve().parent.parent
 
 
@@ -39,11 +41,7 @@ def one_line(err: str) -> str:
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("safety") / "D"
-    assert (
-        synth_main(["--n", "3", "--seed", "0", "--out", str(root), "--size", "16", "--quiet"]) == 0
-    )
-    return root
+    return synth_dataset(tmp_path_factory.mktemp("safety") / "D", 3, 16)
 
 
 # ------------------------------------------------------------ fit-batch --out
@@ -449,15 +447,16 @@ def test_the_commands_take_max_memory(tmp_path, capsys):
 
 @pytest.mark.parametrize("case", ["sphere", "mesh", "perspective"])
 def test_a_render_over_the_limit_is_made_in_bands_that_fit(case):
-    """Bands of rows, each the camera cut to its rows: the image equals the whole render
-    to rounding of the pixel centres (measured at 300x257 in 40-row bands: 1.2e-13 on
-    the sphere, 1e-14 with a perspective camera, bit for bit on a mesh; no coverage
-    changes). The bound 1e-12 is about 10x the measured."""
+    """Bands of rows, each the camera cut to its rows: the same pixels are covered, and
+    the image equals the whole render to rounding. Measured here (120x97 in 30-row
+    bands): 2.7e-14 on the sphere; 7.2e-7 on the lecture's mesh, whose rasterizer's
+    weights carry float32-level rounding. Bounds: 1e-12 and 5e-6 (about 7x the
+    measured)."""
     from diffshade import _memory, _render
 
     kw = dict(
         viewport=ds.Viewport(120, 97),
-        geometry=ds.GlutSphere(20, 16) if case == "mesh" else ds.Sphere(),
+        geometry=ds.GlutSphere(1.0, 20, 16) if case == "mesh" else ds.Sphere(),
         lights=[ds.Light(position=(1, 1, 1, 0))],
         material=ds.Material(specular=0.5, shininess=20.0),
     )
@@ -474,4 +473,7 @@ def test_a_render_over_the_limit_is_made_in_bands_that_fit(case):
         banded = np.asarray(ds.render(scene))
     finally:
         ds.set_max_memory(None)
-    np.testing.assert_allclose(banded, whole, rtol=0, atol=1e-12)
+    covered = np.asarray(ds.fragments(scene).covered).reshape(97, 120)
+    assert covered.sum() > 1000  # the scene shows its geometry
+    np.testing.assert_array_equal(banded.sum(-1) > 0, whole.sum(-1) > 0)
+    np.testing.assert_allclose(banded, whole, rtol=0, atol=5e-6 if case == "mesh" else 1e-12)
