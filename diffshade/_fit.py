@@ -41,6 +41,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
+from ._edges import edge_pixels
 from ._engine import _precision, _solve
 from ._memory import check as check_memory
 from ._memory import fit_bytes
@@ -131,13 +132,25 @@ def closed_form_colors(params: Sequence[Param], separable: bool | str) -> tuple[
     return colors if separable and not pairs else ()
 
 
+REC709 = (0.2126, 0.7152, 0.0722)  # luminance weights of linear RGB
+
+
 def _prepare(
-    k: int, view: View, dtype: Any, exclude_saturated: bool, srgb: bool, batch: bool = False
+    k: int,
+    view: View,
+    dtype: Any,
+    exclude_saturated: bool,
+    srgb: bool,
+    batch: bool = False,
+    *,
+    exclude_edges: bool = False,
+    luminance: bool = False,
 ) -> tuple[Scene, Any, np.ndarray, np.ndarray, float]:
     """A view's scene (cast to ``dtype``), its compacted fragments, and the targets and
     weights over the covered pixels, ``(n, c)`` each (``(B, n, c)`` with ``batch``: the
     image, and the weight if given, then have a leading batch axis); and the targets'
-    quantization (see :func:`_quantum`)."""
+    quantization (see :func:`_quantum`). The target's channels are matched to the
+    scene's by :func:`_channels`."""
     scene = cast(view.scene, dtype)
     c = scene.shape[2]
     h, w = scene.viewport.height, scene.viewport.width
@@ -146,16 +159,17 @@ def _prepare(
     is_8bit = image.dtype == np.uint8
     if image.ndim == len(lead) + 2:
         image = image[..., None]
-    if image.ndim != len(lead) + 3 or image.shape[len(lead) : -1] != (h, w) or image.shape[-1] < c:
+    if image.ndim != len(lead) + 3 or image.shape[len(lead) : -1] != (h, w):
         raise ValueError(
             f"views[{k}].image: expected shape {(*lead, h, w, c)} to match the scene's viewport "
             f"and channels, got {image.shape}"
         )
-    image = image[..., :c].astype(np.float64)
+    image = image.astype(np.float64)
     if is_8bit:
         image = image / 255.0
     # A batch's quantization from its first item (the items share a format).
     quantum = _quantum(image[0] if batch else image, is_8bit, view.image)
+    image = _channels(k, image, scene, quantum, luminance)
     if srgb:
         image = srgb_to_linear(image)
     frags = compute_fragments(scene).compact()
@@ -180,13 +194,70 @@ def _prepare(
     target = np.where(bad, 0.0, target)
     if exclude_saturated and scene.clamp:
         weight[target >= 1.0 - 1e-7] = 0.0
+    if exclude_edges:
+        weight[..., edge_pixels(scene)[pix], :] = 0.0
     return scene, frags, target, weight, quantum
 
 
+def _is_gray(scene: Scene) -> bool:
+    """Whether every color of the scene has equal red, green and blue."""
+    colors = [scene.clear_color, scene.light_model.ambient]
+    for m in (scene.material, scene.back_material):
+        if m is not None:
+            colors += [getattr(m, name) for name in m.colors]
+    for light in scene.lights:
+        colors += [light.ambient, light.diffuse, light.specular]
+    return all(np.ptp(np.asarray(x, np.float64)[..., :3], axis=-1).max() == 0 for x in colors)
+
+
+def _channels(
+    k: int, image: np.ndarray, scene: Scene, quantum: float, luminance: bool
+) -> np.ndarray:
+    """The target's color channels matched to the scene's: RGB (or RGBA: alpha is not
+    fitted) for an RGB scene; one channel (gray, gray and alpha, or with ``luminance``
+    the Rec. 709 luminance of RGB) for a mono scene. A mono scene with a colored RGB
+    target (channels apart by more than its quantization step) is an error, and so is
+    an RGB scene with a one-channel target unless the scene's colors are gray."""
+    have = image.shape[-1]
+    color = image[..., : 3 if have >= 3 else 1]
+    if luminance:
+        if scene.channels != "mono":
+            raise ValueError(
+                "luminance=True fits the luminance of RGB targets with a mono scene; "
+                f"views[{k}].scene has channels 'rgb'"
+            )
+        if color.shape[-1] == 3:
+            return color @ np.asarray(REC709)[:, None]
+        return color
+    if scene.channels == "mono":
+        if color.shape[-1] == 3:
+            step = quantum * math.sqrt(12)
+            spread = np.ptp(color, axis=-1)
+            spread = float(np.max(spread[np.isfinite(spread)], initial=0.0))
+            if spread > step * (1 + 1e-6):
+                raise ValueError(
+                    f"views[{k}].image: an RGB target whose channels differ (by up to "
+                    f"{spread:.3g}, more than its quantization step {step:.2g}) for a mono "
+                    "scene; fit in RGB (scene channels 'rgb'), or fit its luminance "
+                    "(luminance=True, --luminance on the command line: Rec. 709 weights)"
+                )
+        return color[..., :1]
+    if color.shape[-1] == 1:
+        if not _is_gray(scene):
+            raise ValueError(
+                f"views[{k}].image: a one-channel target for an RGB scene whose colors are "
+                "not gray; use a mono scene (channels 'mono'), an RGB target, or gray colors"
+            )
+        return np.repeat(color, 3, axis=-1)
+    return color
+
+
 def _prepare_view(
-    k: int, view: View, dtype: Any, exclude_saturated: bool, srgb: bool
+    k: int, view: View, dtype: Any, exclude_saturated: bool, srgb: bool, **options: bool
 ) -> tuple[_View, float]:
-    scene, frags, target, weight, quantum = _prepare(k, view, dtype, exclude_saturated, srgb)
+    scene, frags, target, weight, quantum = _prepare(
+        k, view, dtype, exclude_saturated, srgb, **options
+    )
     return (
         _View(
             scene=scene,
@@ -228,6 +299,8 @@ def fit(
     tolerance: float = 0.1,
     dtype: Any = None,
     coarse_to_fine: int = 0,
+    exclude_edges: bool = False,
+    luminance: bool = False,
 ) -> FitResult:
     """Fit the ``free`` parameters to one or more views.
 
@@ -255,11 +328,21 @@ def fit(
       filters, scikit-image's ``downscale_local_mean``, rendered at the matching
       viewport), each level starting from the one below; the full-resolution fit
       starts from there. A cheap way to widen the basin of convergence.
+    - ``exclude_edges``: leave out the pixels whose square crosses the silhouette
+      (``_edges``: exact for the analytic sphere), for targets whose edge filtering is
+      unknown. Where it is known to be a box filter (most antialiasing renderers), set
+      the scene's ``samples_per_pixel`` instead and keep those pixels.
+    - ``luminance``: fit a mono scene to the Rec. 709 luminance of RGB targets. Without
+      it, a mono scene takes a gray RGB target's one channel, and a colored one is an
+      error.
     """
     views = _as_views(views)
     check_options(noise, max_steps, tolerance)
     if separable not in ("auto", True, False):
         raise ValueError(f"separable: expected 'auto', True or False, got {separable!r}")
+    for name, value in (("exclude_edges", exclude_edges), ("luminance", luminance)):
+        if not isinstance(value, bool):
+            raise ValueError(f"{name}: expected True or False, got {value!r}")
     if (
         isinstance(coarse_to_fine, bool)
         or not isinstance(coarse_to_fine, int)
@@ -276,6 +359,8 @@ def fit(
             separable=separable,
             exclude_saturated=exclude_saturated,
             srgb=srgb,
+            exclude_edges=exclude_edges,
+            luminance=luminance,
             max_steps=max_steps,
             tolerance=tolerance,
             dtype=dtype,
@@ -294,7 +379,10 @@ def fit(
         )
     use_separable = bool(closed_form_colors(params, separable))
     colors = closed_form_colors(params, "auto")  # also for the shininess scan
-    prepared = [_prepare_view(k, v, dtype, exclude_saturated, srgb) for k, v in enumerate(views)]
+    options = dict(exclude_edges=exclude_edges, luminance=luminance)
+    prepared = [
+        _prepare_view(k, v, dtype, exclude_saturated, srgb, **options) for k, v in enumerate(views)
+    ]
     residuals = sum(int(np.size(p[0].target)) for p in prepared)
     check_memory(
         f"a fit of {residuals} residuals",

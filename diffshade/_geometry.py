@@ -8,6 +8,7 @@ pass through ``stop_gradient``, so their gradients are zero (finite), never NaN.
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar, Self
 
 import equinox as eqx
@@ -19,6 +20,15 @@ from jaxtyping import Array, Bool, Float, Int
 from ._camera import eye_rays, mirrors
 from ._safe import Vec3, dot, normalize
 from ._scene import Ortho, Scene, Sphere
+
+
+def _place(frags: Any, values: Array, background: Array) -> Array:
+    c = values.shape[-1]
+    values = jnp.where(frags.covered[:, None], values, background)
+    if frags.pixels is None:
+        return values.reshape(frags.height, frags.width, c)
+    image = jnp.broadcast_to(background, (frags.height * frags.width, c))
+    return image.at[frags.pixels].set(values).reshape(frags.height, frags.width, c)
 
 
 class _PixelSet(eqx.Module):
@@ -41,24 +51,28 @@ class _PixelSet(eqx.Module):
         keep = np.flatnonzero(np.asarray(self.covered))
         pixels = keep if self.pixels is None else np.asarray(self.pixels)[keep]
 
-        def take(x: Any) -> Any:  # on the host: one copy each, no eager device gathers
-            return jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[keep]), x)
-
         out = eqx.tree_at(
             lambda f: f.pixels, self, jnp.asarray(pixels, jnp.int32), is_leaf=lambda x: x is None
         )
+        return out.take(keep, host=True)
+
+    def take(self, index: np.ndarray, host: bool = False) -> Self:
+        """The samples at ``index`` (a constant index array): traceable, or with ``host``
+        gathered on the host (concrete values: one copy each, no eager device gathers)."""
+        out = self
         for name in self.per_pixel:
-            out = eqx.tree_at(lambda f, name=name: getattr(f, name), out, take(getattr(self, name)))
+            if host:
+                value = jax.tree.map(
+                    lambda a: jnp.asarray(np.asarray(a)[index]), getattr(self, name)
+                )
+            else:
+                value = jax.tree.map(lambda a: a[index], getattr(self, name))
+            out = eqx.tree_at(lambda f, name=name: getattr(f, name), out, value)
         return out
 
     def to_image(self, values: Float[Array, "n c"], background: Float[Array, " c"]) -> Array:
         """Place per-pixel values into an ``(height, width, c)`` image over ``background``."""
-        c = values.shape[-1]
-        values = jnp.where(self.covered[:, None], values, background)
-        if self.pixels is None:
-            return values.reshape(self.height, self.width, c)
-        image = jnp.broadcast_to(background, (self.height * self.width, c))
-        return image.at[self.pixels].set(values).reshape(self.height, self.width, c)
+        return _place(self, values, background)
 
 
 class Fragments(_PixelSet):
@@ -95,6 +109,85 @@ class MeshFragments(_PixelSet):
     weight: tuple[Float[Array, " n"], Float[Array, " n"], Float[Array, " n"]]
 
     per_pixel: ClassVar[tuple[str, ...]] = ("back", "covered", "vertex", "weight")
+
+
+class Footprints(eqx.Module):
+    """Pixels seen through ``k * k`` samples each (``Scene.samples_per_pixel``): a k x k
+    grid over each pixel's square, at the centres of its cells, averaged with equal
+    weights (a box filter).
+
+    ``samples`` holds the samples, ``k * k`` consecutive ones per pixel, in the order
+    of ``pixels`` (:class:`Fragments` or :class:`MeshFragments` of a viewport k times
+    larger each way, whose pixel centres are those sample points). A pixel is
+    ``covered`` when any of its samples is; its value is the mean of its samples,
+    those that miss the geometry taking the clear color.
+    """
+
+    samples: Fragments | MeshFragments
+    covered: Bool[Array, " n"]
+    pixels: Int[Array, " n"] | None
+    height: int = eqx.field(static=True)
+    width: int = eqx.field(static=True)
+    per: int = eqx.field(static=True)  # samples per pixel
+
+    @property
+    def size(self) -> int:
+        return int(self.covered.shape[0])
+
+    @property
+    def coverage(self) -> Float[Array, " n"]:
+        """The fraction of each pixel's samples that hit the geometry."""
+        hit = self.samples.covered.reshape(-1, self.per)
+        return jnp.mean(hit.astype(jnp.result_type(float)), axis=1)
+
+    def resolve(self, values: Float[Array, "m c"], fill: Float[Array, " c"]) -> Array:
+        """Per-sample values to per-pixel means, samples that miss taking ``fill``."""
+        values = jnp.where(self.samples.covered[:, None], values, fill)
+        return jnp.mean(values.reshape(-1, self.per, values.shape[-1]), axis=1)
+
+    def compact(self) -> Self:
+        """Only the covered pixels, each with all its samples (needs concrete values)."""
+        keep = np.flatnonzero(np.asarray(self.covered))
+        pixels = keep if self.pixels is None else np.asarray(self.pixels)[keep]
+        index = (keep[:, None] * self.per + np.arange(self.per)).reshape(-1)
+        samples = self.samples.take(index, host=True)
+        return Footprints(
+            samples=samples,
+            covered=jnp.asarray(np.asarray(self.covered)[keep]),
+            pixels=jnp.asarray(pixels, jnp.int32),
+            height=self.height,
+            width=self.width,
+            per=self.per,
+        )
+
+    def to_image(self, values: Float[Array, "n c"], background: Float[Array, " c"]) -> Array:
+        """Place per-pixel values into an ``(height, width, c)`` image over ``background``."""
+        return _place(self, values, background)
+
+
+def footprints(scene: Scene) -> Footprints:
+    """The geometry stage of a scene with ``samples_per_pixel = k * k``: the samples are
+    the pixels of the same camera with a viewport k times larger each way, regrouped so
+    that each pixel's k x k samples are consecutive."""
+    from ._scene import Viewport  # noqa: PLC0415
+
+    n, vp = scene.samples_per_pixel, scene.viewport
+    k = math.isqrt(n)
+    big = eqx.tree_at(lambda s: s.viewport, scene, Viewport(k * vp.width, k * vp.height))
+    frags = sphere_fragments(big) if isinstance(scene.geometry, Sphere) else mesh_fragments(big)
+    y, x, i, j = np.meshgrid(
+        np.arange(vp.height), np.arange(vp.width), np.arange(k), np.arange(k), indexing="ij"
+    )
+    order = ((y * k + i) * (k * vp.width) + x * k + j).reshape(-1)
+    samples = frags.take(jnp.asarray(order, jnp.int32))
+    return Footprints(
+        samples=samples,
+        covered=jnp.any(samples.covered.reshape(-1, n), axis=1),
+        pixels=None,
+        height=vp.height,
+        width=vp.width,
+        per=n,
+    )
 
 
 def inverse3(m: Float[Array, "3 3"]) -> Float[Array, "3 3"]:

@@ -129,7 +129,14 @@ def scene_from_dict(d: dict) -> Scene:
     """Build a :class:`Scene` from its JSON form (module docstring)."""
     _check_keys("scene", d, Scene.keys)
     kw: dict[str, Any] = {}
-    for key in ("shade_model", "specular_model", "channels", "clamp", "normalize"):
+    for key in (
+        "shade_model",
+        "specular_model",
+        "channels",
+        "clamp",
+        "normalize",
+        "samples_per_pixel",
+    ):
         if key in d:
             kw[key] = d[key]
     if "viewport" in d:
@@ -261,7 +268,8 @@ def _fields(obj: Any, keys: tuple[str, ...]) -> dict[str, Any]:
 
 
 def scene_to_dict(scene: Scene) -> dict:
-    """The JSON form of ``scene``, every key explicit."""
+    """The JSON form of ``scene``, every key explicit (``samples_per_pixel`` only where it
+    is not 1, so that scenes written before it existed keep their bytes)."""
     if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(scene)):
         raise ValueError("scene_to_dict needs concrete values, not traced ones")
     mkeys = (*Material.colors, "shininess")
@@ -291,7 +299,7 @@ def scene_to_dict(scene: Scene) -> dict:
         if scene.back_material is None
         else _fields(scene.back_material, mkeys),
         "geometry": {"type": geometry.type, **_fields(geometry, geometry.keys)},
-    }
+    } | ({} if scene.samples_per_pixel == 1 else {"samples_per_pixel": scene.samples_per_pixel})
 
 
 def scene_to_json(scene: Scene) -> str:

@@ -123,8 +123,9 @@ def check(what: str, need: int) -> None:
         )
 
 
-def render_bytes(height: int, width: int, itemsize: int) -> int:
-    return COMPILE_ALLOWANCE + RENDER_NUMBERS_PER_PIXEL * itemsize * height * width
+def render_bytes(height: int, width: int, itemsize: int, samples_per_pixel: int = 1) -> int:
+    per = RENDER_NUMBERS_PER_PIXEL * samples_per_pixel
+    return COMPILE_ALLOWANCE + per * itemsize * height * width
 
 
 def fit_bytes(residuals: int, unknowns: int, itemsize: int, items: int = 1) -> int:

@@ -15,9 +15,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._geometry import Fragments, MeshFragments
+from ._geometry import Footprints, Fragments, MeshFragments
 from ._params import Param, inject, lower_bound, split, to_natural, to_unconstrained
-from ._render import shade_samples
+from ._render import background, shade_samples
 from ._scene import Scene
 
 
@@ -33,7 +33,7 @@ class View(NamedTuple):
 
 class _View(eqx.Module):
     scene: Scene
-    frags: Fragments | MeshFragments
+    frags: Fragments | MeshFragments | Footprints
     target: jax.Array
     sqrt_w: jax.Array
 
@@ -49,6 +49,14 @@ class _Problem(eqx.Module):
 def _model(view: _View, scene: Scene) -> tuple[jax.Array, jax.Array]:
     color, terms = shade_samples(scene, view.frags)
     return color, terms
+
+
+def _uncovered(view: _View, scene: Scene) -> jax.Array | float:
+    """The clear color's part of each pixel: its samples that miss the geometry (0 but
+    for :class:`Footprints`). No color is fitted there, so it is part of the fixed rest."""
+    if not isinstance(view.frags, Footprints):
+        return 0.0
+    return (1 - view.frags.coverage.astype(scene.dtype))[:, None] * background(scene)
 
 
 def _residuals(theta: jax.Array, problem: _Problem) -> jax.Array:

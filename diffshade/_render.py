@@ -16,7 +16,14 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._geometry import Fragments, MeshFragments, mesh_fragments, sphere_fragments
+from ._geometry import (
+    Footprints,
+    Fragments,
+    MeshFragments,
+    footprints,
+    mesh_fragments,
+    sphere_fragments,
+)
 from ._lighting import Terms, channel, color_sum, combine, lighting_terms, vertex_colors
 from ._memory import check as check_memory
 from ._memory import max_memory, render_bytes
@@ -35,21 +42,29 @@ def fragments(scene: Scene) -> Fragments:
 
     Depends only on the geometry, the modelview, the projection and the
     viewport; compute it once and pass it to :func:`shade` for every change of
-    material or lights.
+    material or lights. With ``samples_per_pixel`` above 1, :class:`Footprints` (the
+    samples of every pixel).
     """
     _require_scene(scene)
     h, w = scene.viewport.height, scene.viewport.width
-    check_memory(f"a {w}x{h} render", render_bytes(h, w, jnp.dtype(scene.dtype).itemsize))
+    n = scene.samples_per_pixel
+    check_memory(f"a {w}x{h} render", render_bytes(h, w, jnp.dtype(scene.dtype).itemsize, n))
+    if max(h, w) * math.isqrt(n) > 16384:
+        raise ValueError(
+            f"Scene.samples_per_pixel: {n} samples per pixel make a {w}x{h} viewport "
+            "sample more than 16384 points across; use fewer samples"
+        )
     if isinstance(scene.geometry, Sphere):
-        return _sphere_fragments(scene)
+        return _sphere_fragments(scene) if n == 1 else _sphere_footprints(scene)
     if hasattr(scene.geometry, "mesh"):
         key = _camera_key(scene)
+        stage = mesh_fragments if n == 1 else footprints
         if key is None:  # traced (inside jit or vmap): no cache
-            return mesh_fragments(scene)
+            return stage(scene)
         if key in _MESH_CACHE:
             _MESH_CACHE[key] = _MESH_CACHE.pop(key)  # most recently used last
             return _MESH_CACHE[key]
-        frags = mesh_fragments(scene)
+        frags = stage(scene)
         _MESH_CACHE[key] = frags
         while len(_MESH_CACHE) > 1 and _cache_bytes() > _MESH_CACHE_BYTES:
             _MESH_CACHE.pop(next(iter(_MESH_CACHE)))  # least recently used
@@ -59,6 +74,7 @@ def fragments(scene: Scene) -> Fragments:
 
 # The analytic ray cast is many small operations: compiled, it is one call.
 _sphere_fragments = eqx.filter_jit(sphere_fragments)
+_sphere_footprints = eqx.filter_jit(footprints)
 
 # Rasterized meshes by geometry and camera: fitting and rendering the same mesh from the
 # same camera again reuse the fragments instead of rasterizing anew.
@@ -84,6 +100,7 @@ def _camera_key(scene: Scene) -> tuple | None:
         values,
         scene.normalize,
         scene.shade_model,
+        scene.samples_per_pixel,
         str(scene.dtype),
     )
 
@@ -160,8 +177,18 @@ def _shade_mesh(scene: Scene, frags: MeshFragments) -> tuple[Array, Terms]:
     return color_sum(primary, secondary, clamp=scene.clamp), terms
 
 
-def shade_samples(scene: Scene, frags: Fragments | MeshFragments) -> tuple[Array, Terms]:
-    """Colors (clamped as the scene says) and the unclamped terms of every sample."""
+def shade_samples(
+    scene: Scene, frags: Fragments | MeshFragments | Footprints
+) -> tuple[Array, Terms]:
+    """Colors (clamped as the scene says) and the unclamped terms of every sample (of
+    every pixel, for :class:`Footprints`: the mean of its samples', the samples that miss
+    taking the clear color in the colors and 0 in the terms)."""
+    if isinstance(frags, Footprints):
+        color, terms = shade_samples(scene, frags.samples)
+        zero = jnp.zeros_like(background(scene))
+        return frags.resolve(color, background(scene)), jax.tree.map(
+            lambda t: frags.resolve(t, zero), terms
+        )
     if isinstance(frags, MeshFragments):
         return _shade_mesh(scene, frags)
     n, material = _sided(scene, frags)
@@ -182,7 +209,7 @@ def shade(scene: Scene, frags: Fragments, *, terms: bool = False) -> Any:
     diffuse and specular contribution of every light, before the clamp.
     """
     _require_scene(scene)
-    if not isinstance(frags, Fragments | MeshFragments):
+    if not isinstance(frags, Fragments | MeshFragments | Footprints):
         raise ValueError(f"frags: expected ds.fragments(scene), got {type(frags).__name__}")
     color, t = shade_samples(scene, frags)
     image = frags.to_image(color, background(scene))
@@ -236,18 +263,19 @@ def _band_rows(scene: Scene, itemsize: int) -> int | None:
     that cannot be cut); too little memory even for one row is the limit's error."""
     h, w = scene.viewport.height, scene.viewport.width
     limit = max_memory()
-    if render_bytes(h, w, itemsize) <= limit:
+    if render_bytes(h, w, itemsize, scene.samples_per_pixel) <= limit:
         return None
     proj = scene.projection
     if not isinstance(proj, Ortho | Frustum | Perspective) or not all(
         _is_concrete(getattr(proj, k)) for k in proj.keys
     ):
         return None
+    n = scene.samples_per_pixel
     image = h * w * (scene.shape[2] + 1) * itemsize  # the output, held whole
-    per_row = render_bytes(1, w, itemsize) - render_bytes(0, w, itemsize)
-    rows = int((limit - render_bytes(0, w, itemsize) - image) // max(per_row, 1))
+    per_row = render_bytes(1, w, itemsize, n) - render_bytes(0, w, itemsize, n)
+    rows = int((limit - render_bytes(0, w, itemsize, n) - image) // max(per_row, 1))
     if rows < 1:
-        check_memory(f"a {w}x{h} render", render_bytes(h, w, itemsize))
+        check_memory(f"a {w}x{h} render", render_bytes(h, w, itemsize, n))
     return rows
 
 

@@ -18,6 +18,7 @@ be rebuilt inside ``jax.jit`` and ``jax.vmap``.
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Any, ClassVar, Literal
 
@@ -563,6 +564,11 @@ class Scene(eqx.Module):
     ``normalize`` ``False``, ``True`` (GL_NORMALIZE) or ``"rescale"``
     (GL_RESCALE_NORMAL).
 
+    ``samples_per_pixel`` (static): 1 samples each pixel at its centre, as OpenGL does
+    without multisampling; ``k * k`` averages a k x k grid of samples over the pixel's
+    square (a box filter: the pixel's covered fraction and its mean shading), as
+    antialiasing renderers draw. Any square number up to :data:`MAX_SAMPLES_PER_PIXEL`.
+
     ``back_material`` lights back faces under two-sided lighting
     (``glMaterial(GL_BACK, ...)``); ``None`` uses ``material`` for both sides.
     """
@@ -581,6 +587,7 @@ class Scene(eqx.Module):
     channels: str = eqx.field(static=True)
     clamp: bool = eqx.field(static=True)
     normalize: bool | str = eqx.field(static=True)
+    samples_per_pixel: int = eqx.field(static=True)
 
     keys: ClassVar[tuple[str, ...]] = (
         "viewport",
@@ -592,6 +599,7 @@ class Scene(eqx.Module):
         "channels",
         "clamp",
         "normalize",
+        "samples_per_pixel",
         "light_model",
         "lights",
         "material",
@@ -616,6 +624,7 @@ class Scene(eqx.Module):
         channels: Literal["rgb", "mono"] = "rgb",
         clamp: bool = True,
         normalize: bool | Literal["rescale"] = False,
+        samples_per_pixel: int = 1,
     ):
         check_choice("Scene", "shade_model", shade_model, SHADE_MODELS)
         check_choice("Scene", "specular_model", specular_model, SPECULAR_MODELS)
@@ -627,6 +636,7 @@ class Scene(eqx.Module):
         self.channels = channels
         self.clamp = clamp
         self.normalize = normalize
+        self.samples_per_pixel = _samples_per_pixel(samples_per_pixel)
         viewport = Viewport() if viewport is None else viewport
         _expect("viewport", viewport, Viewport)
         self.viewport = viewport
@@ -693,10 +703,34 @@ class Scene(eqx.Module):
         return jnp.result_type(self.material.diffuse)
 
 
+MAX_SAMPLES_PER_PIXEL = 1024  # 32 x 32
+
+
+def _samples_per_pixel(n: Any) -> int:
+    k = (
+        math.isqrt(n)
+        if isinstance(n, int | np.integer) and not isinstance(n, bool) and n > 0
+        else 0
+    )
+    if not k or k * k != n or n > MAX_SAMPLES_PER_PIXEL:
+        raise ValueError(
+            "Scene.samples_per_pixel must be a square number k*k (1, 4, 9, 16, ..., "
+            f"{MAX_SAMPLES_PER_PIXEL}), got {n!r}"
+        )
+    return int(n)
+
+
 def _expect(name: str, value: Any, cls: type | tuple[type, ...]) -> None:
     if not isinstance(value, cls):
         names = " or ".join(c.__name__ for c in (cls if isinstance(cls, tuple) else (cls,)))
         raise ValueError(f"Scene.{name} must be a {names}, got {type(value).__name__}")
+
+
+def with_samples(scene: Scene, samples_per_pixel: int) -> Scene:
+    """``scene`` with another ``samples_per_pixel`` (a static field: no ``tree_at``)."""
+    out = copy.copy(scene)
+    object.__setattr__(out, "samples_per_pixel", _samples_per_pixel(samples_per_pixel))
+    return out
 
 
 def cast(scene: Scene, dtype: Any) -> Scene:

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._params import Param, inject, split
-from ._problem import _model, _natural, _Problem
+from ._problem import _model, _natural, _Problem, _uncovered
 
 
 def _owner_of_part(part: str, light: int | None, linear: Sequence[Param]) -> int | None:
@@ -54,7 +54,7 @@ def _bases(theta_n: jax.Array | None, problem: _Problem) -> list[tuple[jax.Array
         scene = v.scene if theta_n is None else inject(v.scene, nonlinear, theta_n)
         scene = inject(scene, linear, jnp.ones(sum(p.size for p in linear), scene.dtype))
         _, terms = _model(v, scene)
-        b = jnp.zeros_like(v.target)
+        b = jnp.zeros_like(v.target) + _uncovered(v, scene)
         basis = [jnp.zeros_like(v.target) for _ in linear]
         for part, light, value in _parts(terms):
             k = _owner_of_part(part, light, linear)
