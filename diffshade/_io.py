@@ -4,9 +4,11 @@ Every JSON key is optional and takes OpenGL's default; unknown keys are errors
 that name the allowed ones. EXR files hold linear float values and the scene
 that made them (the string attribute ``diffshade:scene``); PNG files hold 8-bit
 framebuffer values ``floor(255 * clamp(c) + 0.5)``, as OpenGL writes them (no
-sRGB encoding). Files are written to a temporary name beside the target and
-renamed into place, so a crash never leaves a half-written file under the
-final name.
+sRGB encoding). A fourth channel is alpha, read and written as stored: straight, not
+premultiplied (OpenGL writes the color it computed and the alpha beside it;
+OpenImageIO would otherwise premultiply PNG colors on reading and divide them by alpha
+on writing). Files are written to a temporary name beside the target and renamed
+into place, so a crash never leaves a half-written file under the final name.
 """
 
 from __future__ import annotations
@@ -360,8 +362,10 @@ def _as_hwc(image: Any) -> np.ndarray:
 def write_image(path: str | os.PathLike, image: Any, scene: Scene | None = None) -> None:
     """Write an ``(H, W, C)`` image (row 0 at the top) as EXR (float) or PNG (8-bit).
 
-    ``scene``, if given, is stored in an EXR header as ``diffshade:scene``. The
-    EXR ``DateTime`` attribute is fixed, so equal images give equal bytes.
+    A fourth channel is alpha, written as given, and the colors as given beside it
+    (straight alpha, as OpenGL's framebuffer holds them). ``scene``, if given, is
+    stored in an EXR header as ``diffshade:scene``. The EXR ``DateTime`` attribute is
+    fixed, so equal images give equal bytes.
     """
     if not isinstance(path, str | os.PathLike):
         raise ImageFileError(f"image path: expected a file path, got {type(path).__name__}")
@@ -395,6 +399,7 @@ def write_image(path: str | os.PathLike, image: Any, scene: Scene | None = None)
         data = a if a.dtype == np.uint8 else to_8bit(a)
         data = np.ascontiguousarray(data)
         spec = oiio.ImageSpec(w, h, c, "uint8")
+    spec.attribute("oiio:UnassociatedAlpha", 1)  # the colors as given, not un-premultiplied
 
     def write(tmp: str) -> None:
         out = oiio.ImageOutput.create(tmp)
@@ -418,7 +423,9 @@ def _open(path: str | os.PathLike) -> Any:
     if not path.exists():
         raise MissingImageError(2, "image file not found", str(path))
     oiio = _oiio()
-    inp = oiio.ImageInput.open(str(path))
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)  # the colors as stored, not premultiplied
+    inp = oiio.ImageInput.open(str(path), config)
     if inp is None:
         why = _message(oiio.geterror()) or "unknown format"
         raise ImageFileError(f"{path}: cannot read image ({why})")
@@ -429,11 +436,19 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     """Read an image as a float32 ``(H, W, C)`` array, row 0 at the top.
 
     8-bit files give ``value / 255`` (the framebuffer value, no sRGB decoding);
-    EXR files give their float values.
+    EXR files give their float values. An alpha channel comes as stored, the colors
+    not multiplied by it.
     """
+    return read_image_alpha(path)[0]
+
+
+def read_image_alpha(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`read_image`, and the image's alpha channel ``(H, W)`` (None where the file
+    has none)."""
     inp = _open(path)
     try:
         spec = inp.spec()
+        alpha = spec.alpha_channel
         if spec.format == "uint8":
             data = inp.read_image("uint8")
             a = None if data is None else data.astype(np.float32) / np.float32(255)
@@ -449,7 +464,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     a = np.asarray(a, dtype=np.float32)
     if a.ndim == 2:
         a = a[..., None]
-    return a
+    return a, a[..., alpha] if 0 <= alpha < a.shape[-1] else None
 
 
 def read_image_scene(path: str | os.PathLike) -> Scene | None:
