@@ -13,6 +13,7 @@ into place, so a crash never leaves a half-written file under the final name.
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import json
 import math
@@ -114,7 +115,11 @@ def _material(where: str, d: Any) -> Material:
     return _build(where, Material, d)
 
 
-def _tagged(where: str, d: Any, kinds: dict[str, type], default: str) -> Any:
+def _tagged(
+    where: str, d: Any, kinds: dict[str, type], default: str, base: str | None = None
+) -> Any:
+    """The object of type ``d["type"]``; ``base`` goes to a type that has a ``base`` field
+    (the folder its relative paths are resolved against)."""
     if not isinstance(d, dict):
         raise ValueError(f"{where}: expected a JSON object, got {type(d).__name__}")
     d = dict(d)
@@ -124,11 +129,17 @@ def _tagged(where: str, d: Any, kinds: dict[str, type], default: str) -> Any:
     cls = kinds[kind]
     _check_keys(where, d, ("type", *cls.keys))
     _numbers(where, d, tuple(k for k in cls.keys if k not in TEXT_KEYS))
+    if base is not None and "base" in {f.name for f in dataclasses.fields(cls)}:
+        d["base"] = base
     return _build(where, cls, d)
 
 
-def scene_from_dict(d: dict) -> Scene:
-    """Build a :class:`Scene` from its JSON form (module docstring)."""
+def scene_from_dict(d: dict, *, base: str | os.PathLike | None = None) -> Scene:
+    """Build a :class:`Scene` from its JSON form (module docstring).
+
+    A relative mesh ``path`` is resolved against the folder ``base`` (None: the current
+    folder, when the mesh is used)."""
+    base = None if base is None else os.fspath(base)
     _check_keys("scene", d, Scene.keys)
     kw: dict[str, Any] = {}
     for key in ("shade_model", "specular_model", "channels", "clamp", "normalize"):
@@ -168,12 +179,17 @@ def scene_from_dict(d: dict) -> Scene:
     if d.get("back_material") is not None:
         kw["back_material"] = _material("back_material", d["back_material"])
     if "geometry" in d:
-        kw["geometry"] = _tagged("geometry", d["geometry"], GEOMETRIES, "sphere")
+        kw["geometry"] = _tagged("geometry", d["geometry"], GEOMETRIES, "sphere", base)
     return _build("scene", Scene, kw)
 
 
 def load_scene(source: str | os.PathLike | dict) -> Scene:
     """A :class:`Scene` from a JSON file, a JSON string, or an already parsed dict.
+
+    A relative mesh ``path`` in a file is resolved against the file's folder, so a scene
+    file finds the meshes beside it from any current folder; in a JSON string or a
+    dict it is resolved against the current folder. The path stays as written
+    (:func:`scene_to_dict` gives it back unchanged).
 
     Files are read up to :data:`MAX_SCENE_BYTES`; the JSON must be strict (no
     duplicate keys, no ``NaN``/``Infinity``, numbers as numbers). Every problem is a
@@ -181,6 +197,7 @@ def load_scene(source: str | os.PathLike | dict) -> Scene:
     the field."""
     if isinstance(source, dict):
         return scene_from_dict(source)
+    base = None
     if not isinstance(source, str | os.PathLike):
         raise ValueError(
             f"scene: expected a file path, a JSON string or a dict, got {type(source).__name__}"
@@ -190,6 +207,7 @@ def load_scene(source: str | os.PathLike | dict) -> Scene:
         where = "scene JSON"
     else:
         where = text
+        base = os.path.dirname(os.path.abspath(text))
         try:
             with open(source, "rb") as f:
                 data = f.read(MAX_SCENE_BYTES + 1)
@@ -205,7 +223,7 @@ def load_scene(source: str | os.PathLike | dict) -> Scene:
             text = data.decode("utf-8")
         except UnicodeDecodeError as e:
             raise ValueError(f"{source}: not UTF-8 text (byte {e.start})") from None
-    return scene_from_dict(parse_json(text, where))
+    return scene_from_dict(parse_json(text, where), base=base)
 
 
 def parse_json(text: str, where: str) -> Any:
@@ -468,13 +486,17 @@ def read_image_alpha(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | 
 
 
 def read_image_scene(path: str | os.PathLike) -> Scene | None:
-    """The scene stored in an EXR header by :func:`write_image`, or ``None``."""
+    """The scene stored in an EXR header by :func:`write_image`, or ``None``; a relative
+    mesh path in it is resolved against the image file's folder."""
     inp = _open(path)
     try:
         text = inp.spec().getattribute(SCENE_ATTRIBUTE)
     finally:
         inp.close()
-    return None if text is None else scene_from_dict(parse_json(text, f"{path} header"))
+    if text is None:
+        return None
+    base = os.path.dirname(os.path.abspath(path))
+    return scene_from_dict(parse_json(text, f"{path} header"), base=base)
 
 
 def _message(text: str) -> str:

@@ -220,20 +220,37 @@ def _load_mesh(path: str, mtime: float) -> MeshData:
     )
 
 
+def _folder(base: str | os.PathLike | None) -> str | None:
+    return None if base is None else os.fspath(base)
+
+
 @register_geometry
 class Mesh(Geometry):
     """Any mesh trimesh loads (OBJ, PLY, STL, GLB, ...), in the file's vertex and face
     order (loaded with ``process=False``), with the file's vertex normals, or
-    area-weighted ones where it has none."""
+    area-weighted ones where it has none.
+
+    A relative ``path`` is resolved against the folder ``base`` (None: the current
+    folder); :func:`load_scene` sets ``base`` to the scene file's folder. Only ``path``
+    is part of the scene's JSON, as written: ``base`` is where this scene was read."""
 
     path: str = eqx.field(static=True, converter=os.fspath)
+    base: str | None = eqx.field(static=True, default=None, converter=_folder)
 
     type: ClassVar[str] = "mesh"
     keys: ClassVar[tuple[str, ...]] = ("path",)
 
+    @property
+    def file(self) -> Path:
+        """The mesh file: ``path``, or ``base / path`` for a relative path with a base."""
+        path = Path(self.path)
+        return path if self.base is None or path.is_absolute() else Path(self.base) / path
+
     def __check_init__(self) -> None:
-        if not Path(self.path).is_file():
-            raise ValueError(f"Mesh.path: no such file: {self.path}")
+        if not self.file.is_file():
+            where = "" if str(self.file) == self.path else f" (looked for {self.file})"
+            raise ValueError(f"Mesh.path: no such file: {self.path}{where}")
 
     def mesh(self) -> MeshData:
-        return _load_mesh(str(Path(self.path).resolve()), Path(self.path).stat().st_mtime)
+        file = self.file
+        return _load_mesh(str(file.resolve()), file.stat().st_mtime)

@@ -213,6 +213,8 @@ def _structure_key(scene) -> str:
     from ._params import LIGHT_KEYS, MATERIAL_KEYS  # noqa: PLC0415
 
     d = ds.scene_to_dict(scene)
+    if isinstance(scene.geometry, ds.Mesh):  # one path in two folders: two meshes
+        d["geometry"]["path"] = str(scene.geometry.file.resolve())
     for key in MATERIAL_KEYS:
         d["material"].pop(key)
     d["light_model"].pop("ambient")
