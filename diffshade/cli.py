@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 import traceback
@@ -148,8 +149,6 @@ def _short(v, digits: int = 3) -> str:
 def _enable_compile_cache() -> None:
     """JAX's persistent compilation cache, so that a second ``diffshade`` process on the
     same problem reuses the compiled solve (every compile is cached, however short)."""
-    import os  # noqa: PLC0415
-
     import jax  # noqa: PLC0415
 
     default = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "diffshade"
@@ -171,22 +170,35 @@ def _fit(args: argparse.Namespace) -> int:
     import diffshade as ds  # noqa: PLC0415
 
     from ._batchfile import dumps  # noqa: PLC0415
+    from ._io import read_image_alpha  # noqa: PLC0415
 
     pairs = args.views
     if len(pairs) % 2 or not pairs:
         raise CommandError("give SCENE.json IMAGE pairs (one pair per view)")
+    n = len(pairs) // 2
+    masks = _per_view("--mask", args.mask, n)
+    weights = _per_view("--weight", args.weight, n)
+    inputs = [*pairs, *(m for m in args.mask or [] if m != "alpha"), *(args.weight or [])]
+    outputs = _outputs(args, n, inputs)  # checked before any work: a bad name fails fast
     views = []
-    for scene_path, image_path in zip(pairs[0::2], pairs[1::2], strict=True):
-        views.append(ds.View(ds.load_scene(scene_path), ds.read_image(image_path)))
+    for k, (scene_path, image_path) in enumerate(zip(pairs[0::2], pairs[1::2], strict=True)):
+        scene = ds.load_scene(scene_path)
+        image, alpha = read_image_alpha(image_path)
+        weight = _view_weight(scene, k, image_path, alpha, masks[k], weights[k])
+        views.append(ds.View(scene, image, weight))
     solver = ds.make_solver(args.solver)
     max_steps = args.max_steps or (5000 if args.solver == "adam" else 256)
     if not args.json:
-        n = len(views)
         print(
             f"fitting {args.free} to {n} view{'s' * (n > 1)} with {args.solver} ...",
             file=sys.stderr,
             flush=True,
         )
+    extra = {}  # passed only when asked for
+    if args.exclude_edges:
+        extra["exclude_edges"] = True
+    if args.luminance:
+        extra["luminance"] = True
     result = ds.fit(
         views,
         args.free,
@@ -195,12 +207,163 @@ def _fit(args: argparse.Namespace) -> int:
         srgb=args.srgb,
         separable="auto" if not args.plain else False,
         max_steps=max_steps,
+        **extra,
     )
+    written, notes, scale = _write_outputs(outputs, views, result, args.srgb)
     if args.json:
-        print(dumps(result.to_json()))
+        out = result.to_json()
+        out["written"] = [str(path) for path in written]
+        if scale is not None:
+            out["sheet_scale"] = scale
+        print(dumps(out))
     else:
         print(result.summary())
+        for path, note in zip(written, notes, strict=True):
+            print(f"wrote {path}: {note}")
     return EXIT_OK if result.status == "successful" else EXIT_FAILED
+
+
+OUTPUTS = ("write_fit", "write_residual", "sheet")  # in the order they are written
+
+
+def _per_view(option: str, given: list[str] | None, n: int) -> list[str | None]:
+    """An option given once (for every view) or once per view, as one entry per view."""
+    given = given or []
+    if len(given) in (0, 1):
+        return (given or [None]) * n
+    if len(given) != n:
+        raise CommandError(
+            f"{option}: given {len(given)} times for {n} view{'s' * (n > 1)}; give it once "
+            f"(for every view) or {n} times (one per view, in their order)"
+        )
+    return list(given)
+
+
+def _numbered(path: Path, k: int, n: int) -> Path:
+    """One view's output: ``path`` itself for one view, else ``stem-k.suffix``."""
+    return path if n == 1 else path.with_name(f"{path.stem}-{k}{path.suffix}")
+
+
+def _outputs(args: argparse.Namespace, n: int, inputs: list[str]) -> dict[str, list[Path]]:
+    """The output files per kind, one per view; their names and folders checked, and none
+    of them one of the ``inputs`` or another output."""
+    out: dict[str, list[Path]] = {}
+    seen: dict[str, str] = {os.path.realpath(p): "an input" for p in inputs}
+    for kind in OUTPUTS:
+        given = getattr(args, kind)
+        if given is None:
+            continue
+        option = "--" + kind.replace("_", "-")
+        path = Path(given)
+        if path.suffix.lower() not in (".exr", ".png"):
+            raise CommandError(f"{option} {given}: the output must end in .exr or .png")
+        if not path.parent.is_dir():
+            what = "is not a folder" if path.parent.exists() else "does not exist"
+            raise CommandError(f"{option} {given}: the folder {path.parent} {what}")
+        out[kind] = [_numbered(path, k, n) for k in range(n)]
+        for p in out[kind]:
+            key = os.path.realpath(p)
+            if seen.get(key) == "an input":
+                raise CommandError(f"{option} {given}: {p} is an input; it would be overwritten")
+            if key in seen:
+                raise CommandError(f"{option} {given}: {p} is also written by {seen[key]}")
+            seen[key] = option
+    return out
+
+
+def _view_weight(scene, k: int, image_path: str, alpha, mask: str | None, weight: str | None):
+    """View ``k``'s pixel weights from ``--mask`` and ``--weight`` (None: every pixel
+    counts). A mask file keeps the pixels that are neither black nor fully transparent;
+    ``--mask alpha`` the pixels of the target whose alpha is > 0."""
+    import numpy as np  # noqa: PLC0415
+
+    from ._io import read_image, read_image_alpha  # noqa: PLC0415
+
+    h, w, c = scene.viewport.height, scene.viewport.width, scene.shape[2]
+
+    def fits(option: str, path: str, a) -> None:
+        if a.shape[:2] != (h, w):
+            raise CommandError(
+                f"{option} {path}: {a.shape[1]}x{a.shape[0]} pixels, but view {k}'s viewport "
+                f"is {w}x{h}"
+            )
+
+    total = None
+    if mask == "alpha":
+        if alpha is None:
+            raise CommandError(f"--mask alpha: {image_path} has no alpha channel")
+        fits("--mask alpha", image_path, alpha)
+        total = (alpha > 0).astype(np.float64)
+    elif mask is not None:
+        image, mask_alpha = read_image_alpha(mask)
+        fits("--mask", mask, image)
+        colors = image if mask_alpha is None else image[..., :-1]
+        used = np.any(colors != 0, axis=-1)
+        if mask_alpha is not None:
+            used &= mask_alpha != 0
+        total = used.astype(np.float64)
+    if weight is not None:
+        wt = np.asarray(read_image(weight), np.float64)
+        fits("--weight", weight, wt)
+        if wt.shape[-1] not in (1, c):
+            want = "1" if c == 1 else f"1 or {c}"
+            raise CommandError(
+                f"--weight {weight}: {wt.shape[-1]} channels; expected {want} (the scene's "
+                f"{scene.channels} has {c})"
+            )
+        bad = int(np.sum(~(np.isfinite(wt) & (wt >= 0))))
+        if bad:
+            raise CommandError(f"--weight {weight}: {bad} values are negative or not finite")
+        wt = wt[..., 0] if wt.shape[-1] == 1 else wt
+        if total is None:
+            total = wt
+        else:
+            total = total[..., None] * wt if wt.ndim == 3 else total * wt
+    return total
+
+
+def _write_outputs(outputs: dict[str, list[Path]], views, result, srgb: bool):
+    """Write the fitted renders, residuals and sheets; the paths, what each holds, and the
+    sheets' residual scale (None without sheets)."""
+    if not outputs:
+        return [], [], None
+    import numpy as np  # noqa: PLC0415
+
+    import diffshade as ds  # noqa: PLC0415
+
+    fits, residuals, targets = [], [], []
+    for k, view in enumerate(views):
+        scene = ds.cast(result.scenes[k], view.scene.dtype)
+        fit = np.asarray(ds.render(scene), np.float64)
+        target = np.asarray(view.image, np.float64)[..., : fit.shape[-1]]
+        if srgb:
+            target = ds.srgb_to_linear(target)
+        r = fit - target
+        fits.append((fit, scene))
+        residuals.append(np.where(np.isfinite(r), r, 0.0))  # a NaN target: a pixel ignored
+        targets.append(np.where(np.isfinite(target), target, 0.0))
+    written, notes = [], []
+    for k, path in enumerate(outputs.get("write_fit", [])):
+        ds.write_image(path, fits[k][0], scene=fits[k][1])
+        written.append(path)
+        notes.append(f"the fitted render of view {k}")
+    for k, path in enumerate(outputs.get("write_residual", [])):
+        ds.write_image(path, residuals[k])
+        written.append(path)
+        notes.append(f"fit - target of view {k}")
+    scale = None
+    if "sheet" in outputs:
+        largest = max(float(np.max(np.abs(r), initial=0.0)) for r in residuals)
+        # The power of ten that brings the largest residual into (0.1, 1].
+        scale = 1.0 if largest == 0 else 10.0 ** min(300, math.floor(-math.log10(largest)))
+        if largest * scale > 1:  # log10 rounded up
+            scale /= 10
+        for k, path in enumerate(outputs["sheet"]):
+            sheet = np.concatenate([targets[k], fits[k][0], np.abs(residuals[k]) * scale], axis=1)
+            ds.write_image(path, sheet)
+            written.append(path)
+            notes.append(f"view {k}: target | fit | |fit - target| x {scale:g}")
+    return written, notes, scale
 
 
 def _structure_key(scene) -> str:
@@ -370,6 +533,49 @@ def build_parser() -> argparse.ArgumentParser:
     )
     f.add_argument(
         "--max-steps", type=count, default=None, help="at most this many steps (default 256)"
+    )
+    f.add_argument(
+        "--mask",
+        action="append",
+        metavar="MASK",
+        help="fit only the pixels of this image that are neither black nor fully "
+        "transparent; 'alpha': the pixels of each target whose alpha is > 0. Once for every "
+        "view, or once per view in their order",
+    )
+    f.add_argument(
+        "--weight",
+        action="append",
+        metavar="WEIGHT",
+        help="per-pixel weights >= 0 (an image of 1 channel, or one per color channel); "
+        "once for every view, or once per view. With --mask, the two multiply",
+    )
+    f.add_argument(
+        "--exclude-edges",
+        action="store_true",
+        help="leave out the pixels on the object's silhouette (ds.fit's exclude_edges)",
+    )
+    f.add_argument(
+        "--luminance",
+        action="store_true",
+        help="fit the targets' luminance, not their colors (ds.fit's luminance)",
+    )
+    f.add_argument(
+        "--write-fit",
+        metavar="FIT",
+        help="write the fitted render (.exr or .png; with several views FIT-0, FIT-1, ...)",
+    )
+    f.add_argument(
+        "--write-residual",
+        metavar="RES",
+        help="write fit - target, signed in .exr (a .png clamps it to [0, 1], losing the "
+        "negative values); named per view as --write-fit",
+    )
+    f.add_argument(
+        "--sheet",
+        metavar="SHEET",
+        help="write target | fit | |fit - target| side by side, the residual scaled by a "
+        "power of ten that makes the largest one show (printed, and sheet_scale in --json); "
+        "named per view as --write-fit",
     )
     f.set_defaults(run=_fit)
     b = sub.add_parser("fit-batch", help="fit every sample of a data_synth dataset")
