@@ -4,13 +4,16 @@ Every JSON key is optional and takes OpenGL's default; unknown keys are errors
 that name the allowed ones. EXR files hold linear float values and the scene
 that made them (the string attribute ``diffshade:scene``); PNG files hold 8-bit
 framebuffer values ``floor(255 * clamp(c) + 0.5)``, as OpenGL writes them (no
-sRGB encoding). Files are written to a temporary name beside the target and
-renamed into place, so a crash never leaves a half-written file under the
-final name.
+sRGB encoding). A fourth channel is alpha, read and written as stored: straight, not
+premultiplied (OpenGL writes the color it computed and the alpha beside it;
+OpenImageIO would otherwise premultiply PNG colors on reading and divide them by alpha
+on writing). Files are written to a temporary name beside the target and renamed
+into place, so a crash never leaves a half-written file under the final name.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import json
 import math
@@ -112,7 +115,11 @@ def _material(where: str, d: Any) -> Material:
     return _build(where, Material, d)
 
 
-def _tagged(where: str, d: Any, kinds: dict[str, type], default: str) -> Any:
+def _tagged(
+    where: str, d: Any, kinds: dict[str, type], default: str, base: str | None = None
+) -> Any:
+    """The object of type ``d["type"]``; ``base`` goes to a type that has a ``base`` field
+    (the folder its relative paths are resolved against)."""
     if not isinstance(d, dict):
         raise ValueError(f"{where}: expected a JSON object, got {type(d).__name__}")
     d = dict(d)
@@ -122,11 +129,17 @@ def _tagged(where: str, d: Any, kinds: dict[str, type], default: str) -> Any:
     cls = kinds[kind]
     _check_keys(where, d, ("type", *cls.keys))
     _numbers(where, d, tuple(k for k in cls.keys if k not in TEXT_KEYS))
+    if base is not None and "base" in {f.name for f in dataclasses.fields(cls)}:
+        d["base"] = base
     return _build(where, cls, d)
 
 
-def scene_from_dict(d: dict) -> Scene:
-    """Build a :class:`Scene` from its JSON form (module docstring)."""
+def scene_from_dict(d: dict, *, base: str | os.PathLike | None = None) -> Scene:
+    """Build a :class:`Scene` from its JSON form (module docstring).
+
+    A relative mesh ``path`` is resolved against the folder ``base`` (None: the current
+    folder, when the mesh is used)."""
+    base = None if base is None else os.fspath(base)
     _check_keys("scene", d, Scene.keys)
     kw: dict[str, Any] = {}
     for key in (
@@ -173,12 +186,17 @@ def scene_from_dict(d: dict) -> Scene:
     if d.get("back_material") is not None:
         kw["back_material"] = _material("back_material", d["back_material"])
     if "geometry" in d:
-        kw["geometry"] = _tagged("geometry", d["geometry"], GEOMETRIES, "sphere")
+        kw["geometry"] = _tagged("geometry", d["geometry"], GEOMETRIES, "sphere", base)
     return _build("scene", Scene, kw)
 
 
 def load_scene(source: str | os.PathLike | dict) -> Scene:
     """A :class:`Scene` from a JSON file, a JSON string, or an already parsed dict.
+
+    A relative mesh ``path`` in a file is resolved against the file's folder, so a scene
+    file finds the meshes beside it from any current folder; in a JSON string or a
+    dict it is resolved against the current folder. The path stays as written
+    (:func:`scene_to_dict` gives it back unchanged).
 
     Files are read up to :data:`MAX_SCENE_BYTES`; the JSON must be strict (no
     duplicate keys, no ``NaN``/``Infinity``, numbers as numbers). Every problem is a
@@ -186,6 +204,7 @@ def load_scene(source: str | os.PathLike | dict) -> Scene:
     the field."""
     if isinstance(source, dict):
         return scene_from_dict(source)
+    base = None
     if not isinstance(source, str | os.PathLike):
         raise ValueError(
             f"scene: expected a file path, a JSON string or a dict, got {type(source).__name__}"
@@ -195,6 +214,7 @@ def load_scene(source: str | os.PathLike | dict) -> Scene:
         where = "scene JSON"
     else:
         where = text
+        base = os.path.dirname(os.path.abspath(text))
         try:
             with open(source, "rb") as f:
                 data = f.read(MAX_SCENE_BYTES + 1)
@@ -210,7 +230,7 @@ def load_scene(source: str | os.PathLike | dict) -> Scene:
             text = data.decode("utf-8")
         except UnicodeDecodeError as e:
             raise ValueError(f"{source}: not UTF-8 text (byte {e.start})") from None
-    return scene_from_dict(parse_json(text, where))
+    return scene_from_dict(parse_json(text, where), base=base)
 
 
 def parse_json(text: str, where: str) -> Any:
@@ -368,8 +388,10 @@ def _as_hwc(image: Any) -> np.ndarray:
 def write_image(path: str | os.PathLike, image: Any, scene: Scene | None = None) -> None:
     """Write an ``(H, W, C)`` image (row 0 at the top) as EXR (float) or PNG (8-bit).
 
-    ``scene``, if given, is stored in an EXR header as ``diffshade:scene``. The
-    EXR ``DateTime`` attribute is fixed, so equal images give equal bytes.
+    A fourth channel is alpha, written as given, and the colors as given beside it
+    (straight alpha, as OpenGL's framebuffer holds them). ``scene``, if given, is
+    stored in an EXR header as ``diffshade:scene``. The EXR ``DateTime`` attribute is
+    fixed, so equal images give equal bytes.
     """
     if not isinstance(path, str | os.PathLike):
         raise ImageFileError(f"image path: expected a file path, got {type(path).__name__}")
@@ -403,6 +425,7 @@ def write_image(path: str | os.PathLike, image: Any, scene: Scene | None = None)
         data = a if a.dtype == np.uint8 else to_8bit(a)
         data = np.ascontiguousarray(data)
         spec = oiio.ImageSpec(w, h, c, "uint8")
+    spec.attribute("oiio:UnassociatedAlpha", 1)  # the colors as given, not un-premultiplied
 
     def write(tmp: str) -> None:
         out = oiio.ImageOutput.create(tmp)
@@ -426,7 +449,9 @@ def _open(path: str | os.PathLike) -> Any:
     if not path.exists():
         raise MissingImageError(2, "image file not found", str(path))
     oiio = _oiio()
-    inp = oiio.ImageInput.open(str(path))
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)  # the colors as stored, not premultiplied
+    inp = oiio.ImageInput.open(str(path), config)
     if inp is None:
         why = _message(oiio.geterror()) or "unknown format"
         raise ImageFileError(f"{path}: cannot read image ({why})")
@@ -437,11 +462,19 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     """Read an image as a float32 ``(H, W, C)`` array, row 0 at the top.
 
     8-bit files give ``value / 255`` (the framebuffer value, no sRGB decoding);
-    EXR files give their float values.
+    EXR files give their float values. An alpha channel comes as stored, the colors
+    not multiplied by it.
     """
+    return read_image_alpha(path)[0]
+
+
+def read_image_alpha(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`read_image`, and the image's alpha channel ``(H, W)`` (None where the file
+    has none)."""
     inp = _open(path)
     try:
         spec = inp.spec()
+        alpha = spec.alpha_channel
         if spec.format == "uint8":
             data = inp.read_image("uint8")
             a = None if data is None else data.astype(np.float32) / np.float32(255)
@@ -457,17 +490,21 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     a = np.asarray(a, dtype=np.float32)
     if a.ndim == 2:
         a = a[..., None]
-    return a
+    return a, a[..., alpha] if 0 <= alpha < a.shape[-1] else None
 
 
 def read_image_scene(path: str | os.PathLike) -> Scene | None:
-    """The scene stored in an EXR header by :func:`write_image`, or ``None``."""
+    """The scene stored in an EXR header by :func:`write_image`, or ``None``; a relative
+    mesh path in it is resolved against the image file's folder."""
     inp = _open(path)
     try:
         text = inp.spec().getattribute(SCENE_ATTRIBUTE)
     finally:
         inp.close()
-    return None if text is None else scene_from_dict(parse_json(text, f"{path} header"))
+    if text is None:
+        return None
+    base = os.path.dirname(os.path.abspath(path))
+    return scene_from_dict(parse_json(text, f"{path} header"), base=base)
 
 
 def _message(text: str) -> str:
