@@ -14,16 +14,20 @@ imported, so this module must be imported before anything else imports
 
 Public functions
 ----------------
-``render_gl(scene, vertices, normals, triangles, *, float_output=False, alpha=False)``
+``render_gl(scene, vertices, normals, triangles, *, float_output=False, alpha=False,
+samples=0)``
     Draw a triangle list with per-vertex normals under ``scene`` (diffshade's
     JSON scene schema, as a dict) with the matching fixed-function calls.
     Returns ``(image, info)``: ``image`` is ``(H, W, 3)`` (``(H, W, 4)`` with
     ``alpha=True``), **row 0 at the top**, ``uint8`` framebuffer values (an
     8-bit RGBA buffer) or, with ``float_output=True``, ``float32`` values read
     from an RGBA32F framebuffer object. ``info`` holds ``GL_RENDERER``,
-    ``GL_VERSION``, the backend and framebuffer used.
+    ``GL_VERSION``, the backend and framebuffer used. ``samples=4`` draws into a
+    4x multisample framebuffer object instead and resolves it (see
+    :func:`render_gl`); ``info`` then also holds the sample count Mesa gave and
+    its sample positions.
 ``render_glut_sphere_gl(scene, radius, slices, stacks, *, float_output=False,
-alpha=False, workdir=None)``
+alpha=False, samples=0, workdir=None)``
     The same, but drawing freeglut's own ``glutSolidSphere`` arrays and draw
     calls (captured from the real freeglut by ``glut_feedback.c``, then
     replayed with the same ``glDrawElements(GL_TRIANGLE_STRIP, ...)`` calls);
@@ -145,6 +149,7 @@ class _Context:
         self.width = self.height = 0
         self._buf: Any = None
         self._fbos: dict[tuple[int, int, str], tuple[int, int, int]] = {}
+        self._msaa_fbos: dict[tuple[int, int, str, int], tuple[int, int, int]] = {}
         self._probe = np.zeros((1, 1, 4), np.uint8)
         if self.backend == "osmesa":
             from OpenGL import osmesa
@@ -216,14 +221,41 @@ class _Context:
             raise RuntimeError("eglMakeCurrent (surfaceless) failed")
         self.dpy, self.ctx = dpy, ctx
 
-    def make_current(self, width: int, height: int, kind: str = "default") -> str:
+    def make_current(self, width: int, height: int, kind: str = "default", samples: int = 0) -> str:
         """Make the context current with a ``width`` x ``height`` target and return
         what it is: ``osmesa-rgba8`` (OSMesa's own 8-bit RGBA buffer),
         ``fbo-rgba8``, ``fbo-rgba32f`` or ``osmesa-float`` (OSMesa's float RGBA
         buffer, used for float output when ``FLOAT_TARGET == "osmesa"`` or the
-        context has no framebuffer objects). ``kind``: ``default`` or ``float``."""
+        context has no framebuffer objects). ``kind``: ``default`` or ``float``.
+
+        ``samples`` above 1: a multisample framebuffer object (``fbo-rgba8-msaa4``,
+        ``fbo-rgba32f-msaa4``) is bound for drawing; :meth:`resolve` then blits it
+        into the single-sample framebuffer object of the same format and binds that
+        for reading."""
         GL = _GL
         has_fbo = getattr(self, "has_fbo", False)
+        if samples > 1:
+            if not has_fbo:
+                raise RuntimeError(
+                    "multisampling needs framebuffer objects, which this context lacks"
+                )
+            if self.backend == "osmesa":
+                buf = self._buf
+                if buf is None or buf.shape != (height, width, 4) or buf.dtype != np.uint8:
+                    buf = self._buf = np.zeros((height, width, 4), np.uint8)
+                if not self._osmesa.OSMesaMakeCurrent(
+                    self.ctx, buf, GL.GL_UNSIGNED_BYTE, width, height
+                ):
+                    raise RuntimeError("OSMesaMakeCurrent failed")
+                self.width, self.height = width, height
+            else:
+                self._egl.eglMakeCurrent(
+                    self.dpy, self._egl.EGL_NO_SURFACE, self._egl.EGL_NO_SURFACE, self.ctx
+                )
+            fmt = "rgba32f" if kind == "float" else "rgba8"
+            self._bind_fbo(width, height, fmt)  # the resolve target, made (and kept) first
+            self._bind_msaa_fbo(width, height, fmt, samples)
+            return f"fbo-{fmt}-msaa{samples}"
         if self.backend == "osmesa":
             float_buffer = kind == "float" and (FLOAT_TARGET == "osmesa" or not has_fbo)
             gltype = GL.GL_FLOAT if float_buffer else GL.GL_UNSIGNED_BYTE
@@ -273,6 +305,72 @@ class _Context:
         fbo = self._fbos[key][0]
         GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo)
         GL.glDrawBuffer(GL.GL_COLOR_ATTACHMENT0)
+        GL.glReadBuffer(GL.GL_COLOR_ATTACHMENT0)
+
+    def _bind_msaa_fbo(self, width: int, height: int, fmt: str, samples: int) -> None:
+        """Bind (making it once) a framebuffer object with ``samples``-sample color
+        (``fmt``) and depth (24-bit) renderbuffers."""
+        GL = _GL
+        key = (width, height, fmt, samples)
+        if key not in self._msaa_fbos:
+            fbo = int(GL.glGenFramebuffers(1))
+            color, depth = (int(x) for x in GL.glGenRenderbuffers(2))
+            GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo)
+            internal = GL.GL_RGBA32F if fmt == "rgba32f" else GL.GL_RGBA8
+            for rb, form, attach in (
+                (color, internal, GL.GL_COLOR_ATTACHMENT0),
+                (depth, GL.GL_DEPTH_COMPONENT24, GL.GL_DEPTH_ATTACHMENT),
+            ):
+                GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, rb)
+                GL.glRenderbufferStorageMultisample(
+                    GL.GL_RENDERBUFFER, samples, form, width, height
+                )
+                got = int(
+                    GL.glGetRenderbufferParameteriv(GL.GL_RENDERBUFFER, GL.GL_RENDERBUFFER_SAMPLES)
+                )
+                if got < samples:
+                    raise RuntimeError(f"asked for {samples} samples, the renderbuffer has {got}")
+                GL.glFramebufferRenderbuffer(GL.GL_FRAMEBUFFER, attach, GL.GL_RENDERBUFFER, rb)
+            status = GL.glCheckFramebufferStatus(GL.GL_FRAMEBUFFER)
+            if status != GL.GL_FRAMEBUFFER_COMPLETE:
+                raise RuntimeError(
+                    f"multisample framebuffer object incomplete (status 0x{int(status):x})"
+                )
+            self._msaa_fbos[key] = (fbo, color, depth)
+        GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, self._msaa_fbos[key][0])
+        GL.glDrawBuffer(GL.GL_COLOR_ATTACHMENT0)
+        GL.glReadBuffer(GL.GL_COLOR_ATTACHMENT0)
+
+    def sample_info(self) -> dict:
+        """With a multisample framebuffer bound: ``GL_SAMPLES`` and the sample
+        positions (``glGetMultisamplefv(GL_SAMPLE_POSITION, i)``: fractions of a pixel
+        from its lower-left corner, GL's window y going up), ``None`` where this GL has
+        no ``glGetMultisamplefv``."""
+        GL = _GL
+        n = int(GL.glGetIntegerv(GL.GL_SAMPLES))
+        positions = None
+        if bool(GL.glGetMultisamplefv):
+            positions = []
+            for i in range(n):
+                val = np.zeros(2, np.float32)
+                GL.glGetMultisamplefv(GL.GL_SAMPLE_POSITION, i, val)
+                positions.append([float(val[0]), float(val[1])])
+        return {"samples": n, "sample_positions": positions}
+
+    def resolve(self, width: int, height: int, fmt: str, samples: int) -> None:
+        """Blit (resolve: the mean of each pixel's samples) the multisample framebuffer
+        object into the single-sample one of the same format, and bind that."""
+        GL = _GL
+        msaa = self._msaa_fbos[(width, height, fmt, samples)][0]
+        single = self._fbos[(width, height, fmt)][0]
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, msaa)
+        GL.glReadBuffer(GL.GL_COLOR_ATTACHMENT0)
+        GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, single)
+        GL.glDrawBuffer(GL.GL_COLOR_ATTACHMENT0)
+        GL.glBlitFramebuffer(
+            0, 0, width, height, 0, 0, width, height, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST
+        )
+        GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, single)
         GL.glReadBuffer(GL.GL_COLOR_ATTACHMENT0)
 
 
@@ -444,8 +542,12 @@ def _set_material(face: int, m: dict, channels: str) -> None:
     GL.glMaterialf(face, GL.GL_SHININESS, float(m.get("shininess", 0.0)))
 
 
-def _setup_scene(ctx: _Context, scene: dict, float_output: bool) -> tuple[int, int, str]:
-    """Set all GL state for ``scene``; returns (width, height, framebuffer kind)."""
+def _setup_scene(
+    ctx: _Context, scene: dict, float_output: bool, samples: int = 0
+) -> tuple[int, int, str]:
+    """Set all GL state for ``scene``; returns (width, height, framebuffer kind).
+    ``samples`` above 1 binds a multisample framebuffer object with GL_MULTISAMPLE on
+    (and per-sample shading off: one fragment color per pixel and primitive)."""
     GL = _GL
     _check("scene", scene, _SCENE_KEYS)
     vp = scene.get("viewport", {}) or {}
@@ -463,8 +565,16 @@ def _setup_scene(ctx: _Context, scene: dict, float_output: bool) -> tuple[int, i
     clamp = scene.get("clamp", True)
     normalize = scene.get("normalize", False)
 
-    fb = ctx.make_current(width, height, "float" if float_output else "default")
+    samples = _samples(samples)
+    fb = ctx.make_current(width, height, "float" if float_output else "default", samples)
     _reset_state(ctx)
+    if samples > 1:
+        GL.glEnable(GL.GL_MULTISAMPLE)
+        if bool(GL.glMinSampleShading):  # GL 4.0
+            GL.glDisable(GL.GL_SAMPLE_SHADING)
+        GL.glDisable(GL.GL_SAMPLE_ALPHA_TO_COVERAGE)
+        GL.glDisable(GL.GL_SAMPLE_ALPHA_TO_ONE)
+        GL.glDisable(GL.GL_SAMPLE_COVERAGE)
 
     GL.glViewport(0, 0, width, height)
     cc = _color(scene["clear_color"], "clear_color") if "clear_color" in scene else [0.0] * 4
@@ -585,6 +695,26 @@ def _setup_scene(ctx: _Context, scene: dict, float_output: bool) -> tuple[int, i
     return width, height, fb
 
 
+def _samples(samples: Any) -> int:
+    n = int(samples)
+    if n != samples or n < 0:
+        raise ValueError(f"samples must be 0, 1 or a multisample count (4), got {samples!r}")
+    return n
+
+
+def _resolve_and_read(
+    ctx: _Context, width: int, height: int, float_output: bool, alpha: bool, samples: int
+) -> tuple[np.ndarray, dict]:
+    """The image (resolving a multisample framebuffer first) and, for one, its
+    sample count and positions."""
+    extra: dict[str, Any] = {}
+    if samples > 1:
+        extra = ctx.sample_info()  # the multisample framebuffer object is still bound
+        extra["samples_requested"] = samples
+        ctx.resolve(width, height, "rgba32f" if float_output else "rgba8", samples)
+    return _read(width, height, float_output, alpha), extra
+
+
 def _read(width: int, height: int, float_output: bool, alpha: bool) -> np.ndarray:
     GL = _GL
     GL.glFinish()
@@ -643,21 +773,38 @@ def render_gl(
     *,
     float_output: bool = False,
     alpha: bool = False,
+    samples: int = 0,
 ) -> tuple[np.ndarray, dict]:
     """Render triangles ``(T, 3)`` (indices into ``vertices``/``normals``, ``(V, 3)``)
     with real Mesa under ``scene``. Returns ``(image, info)``, the image row 0 at the
     top: ``uint8`` ``(H, W, 3)`` from an 8-bit RGBA buffer, or ``float32`` from an
-    RGBA32F buffer with ``float_output``; ``(H, W, 4)`` with ``alpha``."""
+    RGBA32F buffer with ``float_output``; ``(H, W, 4)`` with ``alpha``.
+
+    ``samples`` 0 or 1: a single-sample framebuffer, as above. ``samples=4``: OpenGL
+    multisampling, drawn into a framebuffer object with 4-sample color (RGBA8, or
+    RGBA32F with ``float_output``) and depth renderbuffers
+    (``glRenderbufferStorageMultisample``) with GL_MULTISAMPLE on, then resolved by
+    ``glBlitFramebuffer`` into a single-sample framebuffer object of the same format,
+    which is read back. Each
+    sample is covered and depth-tested on its own, but a primitive is shaded once per
+    pixel (GL_SMOOTH colors interpolated at the pixel centre); the resolve is each
+    pixel's mean over its samples. ``info`` then adds ``samples`` (``GL_SAMPLES`` of
+    the multisample framebuffer; fewer than asked raises ``RuntimeError``),
+    ``samples_requested`` and ``sample_positions`` (``[x, y]`` per sample, pixel
+    fractions from the pixel's lower-left corner, y up as in GL's window; ``None``
+    without ``glGetMultisamplefv``)."""
     ctx = _context()
     GL = _GL
     v, n, t = _arrays(vertices, normals, triangles)
-    width, height, fb = _setup_scene(ctx, scene, float_output)
+    samples = _samples(samples)
+    width, height, fb = _setup_scene(ctx, scene, float_output, samples)
     GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
     if t.size:
         _bind_arrays(v, n)
         GL.glDrawElements(GL.GL_TRIANGLES, t.size, GL.GL_UNSIGNED_INT, t)
         _unbind_arrays()
-    return _read(width, height, float_output, alpha), _info(ctx, fb)
+    image, extra = _resolve_and_read(ctx, width, height, float_output, alpha, samples)
+    return image, _info(ctx, fb) | extra
 
 
 def time_frames(
@@ -845,6 +992,7 @@ def render_glut_sphere_gl(
     *,
     float_output: bool = False,
     alpha: bool = False,
+    samples: int = 0,
     workdir: str | os.PathLike | None = None,
 ) -> tuple[np.ndarray, dict]:
     """Render freeglut's own ``glutSolidSphere(radius, slices, stacks)`` under
@@ -858,7 +1006,8 @@ def render_glut_sphere_gl(
     cached per process and in ``workdir``, default a temporary folder) and its
     exact float32 arrays are replayed here with the same calls freeglut makes
     (client vertex/normal arrays, one ``glDrawElements(GL_TRIANGLE_STRIP)`` per
-    stack)."""
+    stack). ``samples`` as for :func:`render_gl`."""
+    samples = _samples(samples)
     key = (float(radius), int(slices), int(stacks))
     if key not in _CAPTURES:
         if workdir is None:
@@ -875,16 +1024,17 @@ def render_glut_sphere_gl(
         "TRIANGLE_FAN": GL.GL_TRIANGLE_FAN,
     }
     v, n = cap["vertices"], cap["normals"]
-    width, height, fb = _setup_scene(ctx, scene, float_output)
+    width, height, fb = _setup_scene(ctx, scene, float_output, samples)
     GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
     _bind_arrays(v, n)
     for mode, idx in cap["draws"]:
         idx32 = np.ascontiguousarray(idx.astype(np.uint32))
         GL.glDrawElements(modes[mode], idx32.size, GL.GL_UNSIGNED_INT, idx32)
     _unbind_arrays()
-    info = _info(ctx, fb)
+    image, extra = _resolve_and_read(ctx, width, height, float_output, alpha, samples)
+    info = _info(ctx, fb) | extra
     info["glut_capture"] = {k: cap[k] for k in ("GL_RENDERER", "GL_VERSION")}
-    return _read(width, height, float_output, alpha), info
+    return image, info
 
 
 __all__ = [
