@@ -13,7 +13,10 @@ Mesa is needed: on a developer's machine these tests skip with the reason; under
 
 from __future__ import annotations
 
+import json
 import os
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -259,11 +262,16 @@ def _clip_distance(scene, frags, pixels):
 
 def _edge_distance(scene, pixels):
     """Distance (pixels) from each pixel center to the nearest projected triangle edge."""
-    mesh = scene.geometry.mesh()
-    win = _window(scene)[:, :2]
     h = scene.viewport.height
     rows, cols = np.divmod(pixels, scene.viewport.width)
-    c = np.stack([cols + 0.5, h - rows - 0.5], -1)
+    return _point_edge_distance(scene, np.stack([cols + 0.5, h - rows - 0.5], -1))
+
+
+def _point_edge_distance(scene, c):
+    """Distance (pixels) from each window point ``c`` (``(N, 2)``, y up) to the nearest
+    projected triangle edge."""
+    mesh = scene.geometry.mesh()
+    win = _window(scene)[:, :2]
     tri = mesh.triangles
     best = np.full(len(c), np.inf)
     for i, j in ((0, 1), (1, 2), (2, 0)):
@@ -437,3 +445,241 @@ def test_glut_sphere_is_freeglut_exactly(tmp_path):
         np.testing.assert_array_equal(mesh.vertices, cap["vertices"].astype(np.float64))
         np.testing.assert_array_equal(mesh.normals, cap["normals"].astype(np.float64))
         np.testing.assert_array_equal(mesh.triangles, cap["feedback_triangles"])
+
+
+# ------------------------------------------------------------------- multisampling
+
+MSAA_RESULTS = Path(__file__).resolve().parents[1] / "experiments" / "results" / "msaa_parity.json"
+MSAA_SCENES = ("lecture", "flat", "perspective")  # smooth ortho 500x500, flat, perspective
+WHITE = {"emission": 1.0, "ambient": 0.0, "diffuse": 0.0, "specular": 0.0}  # coverage only
+
+
+def _cpu_model():
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                return value.strip()
+    except OSError:
+        pass
+    return None
+
+
+def _grid_cells(positions, k=4):
+    """Mesa's sample positions (pixel fractions, y up) as cells ``(row from the top,
+    column)`` of diffshade's k x k footprint grid, or ``None`` if one is off the grid."""
+    cells = []
+    for x, y in positions or ():
+        j, i = x * k - 0.5, (1 - y) * k - 0.5
+        if abs(j - round(j)) > 1e-6 or abs(i - round(i)) > 1e-6:
+            return None
+        cells.append((int(round(i)), int(round(j))))
+    return cells or None
+
+
+def _diff_stats(a, b, where):
+    """Max and RMS (over pixels and channels) of ``a - b`` on the pixels ``where``."""
+    e = np.abs(a - b)[where]
+    if e.size == 0:
+        return 0.0, 0.0
+    return float(e.max()), float(np.sqrt(np.mean(e**2)))
+
+
+def _exact_area(scene):
+    """The projected mesh's exact area in pixels: its front-facing triangles' (a closed
+    convex mesh seen from outside, unclipped, so they tile its silhouette once)."""
+    win = _window(scene)[:, :2]
+    t = scene.geometry.mesh().triangles
+    a, b, c = win[t[:, 0]], win[t[:, 1]], win[t[:, 2]]
+    cross = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    return float(0.5 * cross[cross > 0].sum()), float(-0.5 * cross[cross < 0].sum())
+
+
+def msaa_figures(scene):
+    """Mesa's 4x multisampled float render of ``scene`` against diffshade's footprints
+    (``samples_per_pixel`` 1, 4, 16): per-pixel color differences on interior and edge
+    pixels, and coverage. Returns ``(figures, info, arrays)``."""
+    from diffshade._scene import with_samples
+
+    mesh = scene.geometry.mesh()
+    d = ds.scene_to_dict(scene)
+    args = (mesh.vertices, mesh.normals, mesh.triangles)
+    img, info = gl.render_gl(d, *args, float_output=True, alpha=True, samples=4)
+    white = d | {"material": WHITE, "clear_color": [0.0, 0.0, 0.0, 0.0]}
+    wimg, winfo = gl.render_gl(white, *args, float_output=True, samples=4)
+    assert info["samples"] == winfo["samples"] == 4, info
+    n = info["samples"]
+    # Each pixel's covered fraction: quarters, up to float rounding of the perspective-
+    # correct emission (0.99999994 for 1 in the perspective scene).
+    raw = wimg[..., 0].astype(np.float64)
+    cov_gl = np.round(raw * n) / n
+    assert np.abs(raw - cov_gl).max() < 1e-6
+    h, w = cov_gl.shape
+    c = 1 if scene.channels == "mono" else 3
+    ref = img[..., :c].astype(np.float64)
+
+    ours, cov, frags = {}, {}, {}
+    for k in (1, 4, 16):
+        sk = with_samples(scene, k)
+        f = frags[k] = ds.fragments(sk)
+        ours[k] = np.asarray(ds.shade(sk, f), np.float64)[..., :c]
+        cv = f.coverage if k > 1 else f.covered
+        cov[k] = np.asarray(cv, np.float64).reshape(h, w)
+    partial = lambda x: (x > 0) & (x < 1)  # noqa: E731
+    interior = (cov_gl == 1) & (cov[1] == 1) & (cov[4] == 1) & (cov[16] == 1)
+    edge = partial(cov_gl) | partial(cov[4]) | partial(cov[16])
+    # Interior pixels inside one triangle (all 16 footprint samples see the same one;
+    # Mesa's 4 sample positions are among them, see below): there Mesa's color is the
+    # triangle's at the pixel centre, the footprint's the mean over its grid.
+    s16 = frags[16].samples
+    hit16 = np.asarray(s16.covered).reshape(h, w, 16)
+    vert = np.stack([np.asarray(v).reshape(h, w, 16) for v in s16.vertex], -1)
+    one_triangle = interior & hit16.all(-1) & (vert == vert[:, :, :1]).all((-1, -2))
+
+    exact, back = _exact_area(scene)
+    fig = {
+        "viewport": [w, h],
+        "shade_model": scene.shade_model,
+        "projection": type(scene.projection).__name__,
+        "triangles": int(len(mesh.triangles)),
+        "pixels": {
+            "interior": int(interior.sum()),
+            "interior_one_triangle": int(one_triangle.sum()),
+            "edge": int(edge.sum()),
+        },
+        "exact_area_px": exact,
+        "mesa_coverage_px": float(cov_gl.sum()),
+        "mesa_coverage_minus_exact_px": float(cov_gl.sum() - exact),
+        "spp": {},
+    }
+    assert abs(exact - back) < 1e-6 * exact  # closed: front and back areas agree
+    for k in (1, 4, 16):
+        imax, irms = _diff_stats(ours[k], ref, interior)
+        omax, _ = _diff_stats(ours[k], ref, one_triangle)
+        emax, erms = _diff_stats(ours[k], ref, edge)
+        cmax, crms = _diff_stats(cov[k], cov_gl, edge)
+        fig["spp"][str(k)] = {
+            "interior_max": imax,
+            "interior_rms": irms,
+            "interior_one_triangle_max": omax,
+            "edge_max": emax,
+            "edge_rms": erms,
+            "edge_coverage_max": cmax,
+            "edge_coverage_rms": crms,
+            "coverage_minus_mesa_px": float(cov[k].sum() - cov_gl.sum()),
+            "coverage_minus_exact_px": float(cov[k].sum() - exact),
+        }
+
+    # Mesa's sample positions are cells of the 4 x 4 footprint grid (llvmpipe's standard
+    # pattern): the footprint's samples there must give Mesa's coverage, apart from
+    # samples within GL's sub-pixel precision of an edge.
+    cells = _grid_cells(info.get("sample_positions"))
+    fig["mesa_positions_as_4x4_cells"] = cells
+    if cells is not None:
+        hit = hit16.reshape(h, w, 4, 4)
+        at_mesa = np.mean([hit[:, :, i, j] for i, j in cells], axis=0)
+        differ = np.flatnonzero((at_mesa != cov_gl).reshape(-1))
+        rows, cols = np.divmod(differ, w)
+        pos = np.asarray(info["sample_positions"], np.float64)
+        pts = np.stack([cols[:, None] + pos[:, 0], (h - 1 - rows)[:, None] + pos[:, 1]], -1)
+        dist = _point_edge_distance(scene, pts.reshape(-1, 2)).reshape(-1, n).min(-1)
+        fig["coverage_at_mesa_positions"] = {
+            "pixels_differ": int(len(differ)),
+            "max_edge_distance": float(dist.max()) if len(dist) else 0.0,
+        }
+        assert np.all(dist <= EDGE_TOLERANCE), fig["coverage_at_mesa_positions"]
+        assert len(differ) <= MAX_EDGE_PIXELS * cov_gl.sum() + 2, fig["coverage_at_mesa_positions"]
+    return fig, info
+
+
+def _write_json(path, data):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def test_msaa_4x_against_footprints(mesa, tmp_path_factory, record_property):
+    """Mesa's 4x multisampling against diffshade's pixel footprints.
+
+    Mesa covers and depth-tests each of 4 samples (a rotated pattern) but shades a
+    primitive once per pixel, at its centre; the footprint averages coverage and
+    shading over a k x k grid. So where one triangle covers the whole pixel they agree
+    to rounding (a triangle's colors are affine in the window under ``glOrtho``), and
+    on silhouettes the footprint is much closer to Mesa than point sampling. Writes the
+    figures to experiments/results/msaa_parity.json."""
+    start = time.perf_counter()
+    all_scenes = scenes(tmp_path_factory.getbasetemp())
+    figures, info = {}, None
+    for name in MSAA_SCENES:
+        figures[name], info = msaa_figures(all_scenes[name])
+    seconds = time.perf_counter() - start
+    record_property("GL_RENDERER", info["GL_RENDERER"])
+    _write_json(
+        MSAA_RESULTS,
+        {
+            "what": (
+                "Mesa (llvmpipe) 4x MSAA, RGBA32F, resolved by glBlitFramebuffer, against "
+                "diffshade with samples_per_pixel 1 (point sampling), 4 and 16 (k x k box "
+                "footprints). Color differences are per channel, max and RMS over the pixels "
+                "and channels of each set. interior: fully covered in Mesa and in every "
+                "diffshade render; interior_one_triangle: interior pixels whose 16 footprint "
+                "samples all see one triangle; edge: partially covered in Mesa or in the "
+                "4- or 16-sample footprint. Coverage: Mesa's from an emission-only white "
+                "render on black; diffshade's the fraction of footprint samples hit "
+                "(0 or 1 for spp 1); exact_area_px is the projected mesh's area."
+            ),
+            "GL_RENDERER": info["GL_RENDERER"],
+            "GL_VERSION": info["GL_VERSION"],
+            "backend": info["backend"],
+            "framebuffer": info["framebuffer"],
+            "samples": info["samples"],
+            "sample_positions": info["sample_positions"],
+            "sample_positions_note": "pixel fractions from the lower-left corner, y up",
+            "cpu_model": _cpu_model(),
+            "cpu_count": os.cpu_count(),
+            "test_seconds": round(seconds, 2),
+            "scenes": figures,
+        },
+    )
+    print(json.dumps(figures, indent=1))
+
+    for name, fig in figures.items():
+        spp = fig["spp"]
+        one, four, sixteen = spp["1"], spp["4"], spp["16"]
+        # Edge pixels: the footprint is much closer to Mesa's resolve than point sampling
+        # (measured edge RMS lecture 0.084 / 0.041 / 0.026 for spp 1 / 4 / 16, flat
+        # 0.067 / 0.032 / 0.023, perspective 0.086 / 0.041 / 0.027).
+        assert four["edge_rms"] <= 0.6 * one["edge_rms"], (name, spp)  # measured 0.47-0.48
+        assert sixteen["edge_rms"] <= 0.85 * four["edge_rms"], (name, spp)  # 0.65-0.72
+        assert four["edge_max"] <= 0.6 * one["edge_max"], (name, spp)  # 0.37-0.50
+        # The same for coverage alone (measured edge coverage RMS lecture 0.36 / 0.18 /
+        # 0.12, flat 0.29 / 0.14 / 0.10, perspective 0.34 / 0.16 / 0.11).
+        assert four["edge_coverage_rms"] <= 0.6 * one["edge_coverage_rms"], (name, spp)  # 0.48
+        assert sixteen["edge_coverage_rms"] <= 0.85 * four["edge_coverage_rms"], (name, spp)
+        # (0.65-0.72); a footprint pixel is never a whole sample of Mesa's (1/4) off:
+        assert four["edge_coverage_max"] <= 0.25 and sixteen["edge_coverage_max"] <= 0.25
+        # Total coverage: Mesa's, the 4- and the 16-sample footprint's within 0.3 % of the
+        # projected mesh's exact area (measured at most 0.15 %, 0.11 % and 0.06 %).
+        for total in (fig["mesa_coverage_minus_exact_px"], four["coverage_minus_exact_px"]):
+            assert abs(total) <= 3e-3 * fig["exact_area_px"], (name, fig)
+        assert abs(sixteen["coverage_minus_exact_px"]) <= 3e-3 * fig["exact_area_px"]
+        # Pixels inside one triangle: the same color to float32 rounding under glOrtho
+        # (measured 1.6e-6, all spp); under perspective the grid's mean of a perspective-
+        # correct interpolation differs from its centre value (measured 7.7e-5 for 16,
+        # 6.2e-5 for 4, 2.2e-6 for point sampling at the centre).
+        for k, s in spp.items():
+            bound = 1e-5 if (fig["projection"] == "Ortho" or k == "1") else 2e-4
+            assert s["interior_one_triangle_max"] <= bound, (name, k, s)
+        if fig["shade_model"] == "smooth":
+            # Interior pixels across triangle edges: Mesa takes each triangle's color at
+            # the pixel centre (extrapolated for the triangle that misses it), weighted by
+            # its samples; continuous colors keep that small (measured max lecture 0.0030,
+            # perspective 0.016; RMS at most 1.5e-4 and 7.5e-4).
+            for s in spp.values():
+                assert s["interior_max"] <= (0.006 if name == "lecture" else 0.03), (name, s)
+                assert s["interior_rms"] <= 2e-3, (name, s)
+        else:
+            # Flat: the color jumps across every triangle edge, which footprints blend as
+            # Mesa's samples do (measured interior RMS 0.017 / 0.0074 / 0.0055).
+            assert four["interior_rms"] <= 0.6 * one["interior_rms"], (name, spp)  # 0.43
