@@ -607,7 +607,7 @@ def test_msaa_4x_against_footprints(mesa, tmp_path_factory, record_property):
     shading over a k x k grid. So where one triangle covers the whole pixel they agree
     to rounding (a triangle's colors are affine in the window under ``glOrtho``), and
     on silhouettes the footprint is much closer to Mesa than point sampling. Writes the
-    figures to experiments/results/msaa_parity.json."""
+    figures to experiments/results/msaa_parity.json with ``DIFFSHADE_RECORD=1``."""
     start = time.perf_counter()
     all_scenes = scenes(tmp_path_factory.getbasetemp())
     figures, info = {}, None
@@ -615,7 +615,10 @@ def test_msaa_4x_against_footprints(mesa, tmp_path_factory, record_property):
         figures[name], info = msaa_figures(all_scenes[name])
     seconds = time.perf_counter() - start
     record_property("GL_RENDERER", info["GL_RENDERER"])
-    _write_json(
+    # The committed figures are rewritten only when asked (DIFFSHADE_RECORD=1), so that a
+    # test run leaves the tree as it was.
+    record = _write_json if os.environ.get("DIFFSHADE_RECORD") == "1" else (lambda *_: None)
+    record(
         MSAA_RESULTS,
         {
             "what": (
