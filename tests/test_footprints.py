@@ -46,17 +46,19 @@ def lambert(size=128, samples=1, diffuse=0.5, **kw):
     )
 
 
-def disc_area_in_pixels(size: int, extent: float = 1.5, radius: float = 1.0) -> np.ndarray:
-    """The exact area of the disc (the unit sphere's silhouette) inside each pixel of a
-    ``size x size`` view of ``[-extent, extent]^2``, by quadrature of the chord length
-    (row 0 at the top)."""
+def disc_area_in_pixels(
+    size: int, extent: float = 1.5, radius: float = 1.0, centre: tuple = (0.0, 0.0)
+) -> np.ndarray:
+    """The exact area of the disc (a sphere's silhouette under glOrtho) inside each pixel
+    of a ``size x size`` view of ``[-extent, extent]^2``, by quadrature of the chord
+    length (row 0 at the top); ``centre`` in pixels from the view's centre."""
     r = radius * size / (2 * extent)  # in pixels
-    c = size / 2
+    cx, cy = size / 2 + centre[0], size / 2 + centre[1]
     area = np.zeros((size, size))
     for row in range(size):
-        y0, y1 = (size - 1 - row) - c, (size - row) - c
+        y0, y1 = (size - 1 - row) - cy, (size - row) - cy
         for col in range(size):
-            x0, x1 = col - c, col + 1 - c
+            x0, x1 = col - cx, col + 1 - cx
             near = math.hypot(max(0, x0, -x1), max(0, y0, -y1))
             far = math.hypot(max(abs(x0), abs(x1)), max(abs(y0), abs(y1)))
             if near >= r:
@@ -97,6 +99,28 @@ def test_exclude_edges_is_exactly_the_pixels_the_silhouette_crosses(exact_area):
     got = edge_pixels(lambert()).reshape(128, 128)
     want = (exact_area > 1e-12) & (exact_area < 1 - 1e-12)
     assert np.array_equal(got, want), (np.sum(got & ~want), np.sum(want & ~got))
+
+
+def test_exclude_edges_finds_a_silhouette_that_crosses_no_corner():
+    """A disc of radius 0.53 pixel centred in a pixel pokes into its four neighbours
+    through their edges without reaching a corner (0.71 pixel away): those pixels are
+    edge pixels too (a test of the corners alone misses them). One of radius 0.3 pixel
+    touches no edge of its pixel at all (only the inside does)."""
+    size, extent = 16, 1.5
+    px = 2 * extent / size
+    mv = np.eye(4)
+    mv[:2, 3] = px / 2  # the centre of pixel (row 7, col 8)
+    for radius, count in ((0.53, 5), (0.3, 1)):
+        scene = ds.Scene(
+            viewport=ds.Viewport(size, size),
+            projection=ds.Ortho(-extent, extent, -extent, extent, -10.0, 10.0),
+            modelview=mv,
+            geometry=ds.Sphere(radius * px),
+        )
+        area = disc_area_in_pixels(size, extent, radius * px, centre=(0.5, 0.5))
+        want = (area > 1e-12) & (area < 1 - 1e-12)
+        assert want.sum() == count
+        np.testing.assert_array_equal(edge_pixels(scene).reshape(size, size), want)
 
 
 @pytest.mark.parametrize(
@@ -362,3 +386,5 @@ def test_fit_with_footprints_over_a_clear_color_recovers_the_render(separable):
                separable=separable)  # fmt: skip
     np.testing.assert_allclose(r.params["material.diffuse"], truth["diffuse"][:3], atol=1e-8)
     np.testing.assert_allclose(r.params["material.shininess"], 15.0, atol=1e-6)
+    if separable:  # the clear color's part is in the closed form's fixed rest
+        assert r.method == "separable", r.method
