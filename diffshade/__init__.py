@@ -15,12 +15,14 @@ from ._fit import default_solver as default_solver
 from ._fit import fit as fit
 from ._fit import make_solver as make_solver
 from ._fit import srgb_to_linear as srgb_to_linear
+from ._geometry import Footprints as Footprints
 from ._geometry import Fragments as Fragments
 from ._geometry import MeshFragments as MeshFragments
 from ._io import ImageFileError as ImageFileError
 from ._io import MissingImageError as MissingImageError
 from ._io import load_scene as load_scene
 from ._io import read_image as read_image
+from ._io import read_image_alpha as read_image_alpha
 from ._io import read_image_scene as read_image_scene
 from ._io import save_scene as save_scene
 from ._io import scene_from_dict as scene_from_dict
