@@ -313,3 +313,40 @@ def test_usage_errors_are_one_line_and_come_before_the_fit(tmp_path, scene_file,
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1 and "fitting" not in err, err
     assert sorted(os.listdir(tmp_path)) == ["neg.exr", "s.json", "small.png", "t.exr", "w4.exr"]
+
+
+# ------------------------------------------------------------ edges and luminance
+
+
+def test_exclude_edges_and_luminance_reach_ds_fit(tmp_path, capsys, scene_file):
+    """``--exclude-edges`` fits exactly as ``ds.fit(exclude_edges=True)``; ``--luminance``
+    fits a mono scene to a colored target's Rec. 709 luminance, and without it the
+    colored target is a one-line usage error naming both choices."""
+    target = two_halves()
+    ds.write_image(tmp_path / "t.exr", target)
+    status, out = fit_json(capsys, scene_file, tmp_path / "t.exr", "--exclude-edges")
+    assert status == 0
+    want = ds.fit(
+        (ds.load_scene(scene_file), ds.read_image(tmp_path / "t.exr")),
+        FREE,
+        ds.make_solver("lm"),
+        exclude_edges=True,
+    )
+    np.testing.assert_allclose(out["params"][FREE], want.params[FREE], rtol=1e-9)
+    plain = python_fit((ds.load_scene(scene_file), ds.read_image(tmp_path / "t.exr")))
+    assert not np.allclose(out["params"][FREE], plain.params[FREE], rtol=1e-6)
+    mono = tmp_path / "mono.json"
+    mono.write_text(json.dumps({**SCENE, "channels": "mono", "material": {"diffuse": 0.5}}))
+    assert main(["fit", "--free", FREE, str(mono), str(tmp_path / "t.exr")]) == 2
+    err = capsys.readouterr().err
+    error = err.splitlines()[-1]  # after the progress line, one line
+    assert error.startswith("diffshade fit: error:") and "Traceback" not in err
+    assert "channels differ" in error and "--luminance" in error
+    status, out = fit_json(capsys, mono, tmp_path / "t.exr", "--luminance")
+    want = ds.fit(
+        (ds.load_scene(mono), ds.read_image(tmp_path / "t.exr")),
+        FREE,
+        ds.make_solver("lm"),
+        luminance=True,
+    )
+    np.testing.assert_allclose(out["params"][FREE], want.params[FREE], rtol=1e-9)
