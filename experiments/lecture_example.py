@@ -111,9 +111,6 @@ def run(out: Path, clicks: str, color_material: str, seed: int, quick: bool) -> 
     ok, why = reference.glut_available()
     if not ok:
         raise SystemExit(f"{NAME}: cannot run the GLUT program: {why}")
-    ok, why = reference.gl_available()
-    if not ok:
-        raise SystemExit(f"{NAME}: no Mesa OpenGL: {why}")
 
     raw = out / "raw"
     raw.mkdir(parents=True, exist_ok=True)

@@ -12,6 +12,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import jax  # noqa: E402
 
 import diffshade as ds  # noqa: E402
+from tests.gl import reference as gl_reference  # noqa: E402  (before anything imports OpenGL)
 
 ds.set_cpu_flags()
 jax.config.update("jax_enable_x64", True)
@@ -38,3 +39,18 @@ def quick_experiments(tmp_path_factory):
         if run.process.poll() is None:
             run.process.kill()
             run.process.communicate()
+
+
+def pytest_report_header(config):
+    """Which real OpenGL the parity tests use here, and which renderer it is."""
+    platform, why = gl_reference.PLATFORM
+    try:
+        ok, what = gl_reference.gl_available()
+    except Exception as e:  # noqa: BLE001 - a bug in the reference: its tests will fail
+        ok, what = False, f"the reference failed: {type(e).__name__}: {e}"
+    glut_ok, glut_why = gl_reference.glut_available()
+    return [
+        f"OpenGL reference: {platform} ({why}); "
+        + (f"GL_RENDERER {what}" if ok else f"unavailable: {what}"),
+        f"GLUT programs: {'yes' if glut_ok else 'no'} ({glut_why})",
+    ]

@@ -21,12 +21,13 @@ import diffshade as ds
 from tests.experiment_runs import check_png, finite, import_script, read_csv, run_script
 
 
-def _need_mesa() -> None:
-    for ok, why in (reference.glut_available(), reference.gl_available()):
-        if not ok:
-            if os.environ.get("CI", "").lower() == "true":
-                pytest.fail(f"CI=true but Mesa/freeglut is missing: {why}")
-            pytest.skip(f"needs Mesa OpenGL and freeglut: {why}")
+def _need_glut() -> None:
+    """The lecture's program runs under freeglut and Xvfb (GLX), not the headless GL."""
+    ok, why = reference.glut_available()
+    if not ok:
+        if os.environ.get("CI", "").strip().lower() in ("true", "1", "yes"):
+            pytest.fail(f"CI is set but freeglut or Xvfb is missing: {why}")
+        pytest.skip(f"needs freeglut and Xvfb: {why}")
 
 
 def test_forward_accuracy_quick(tmp_path):
@@ -82,7 +83,7 @@ def test_forward_accuracy_quick(tmp_path):
 
 
 def test_lecture_example_quick(tmp_path):
-    _need_mesa()
+    _need_glut()
     r = run_script("lecture_example.py", tmp_path)
     le = import_script("lecture_example")
     clicks = le.QUICK_CLICKS

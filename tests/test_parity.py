@@ -33,7 +33,7 @@ def _need(ok_reason):
     ok, reason = ok_reason
     if ok:
         return
-    if os.environ.get("CI") == "true":
+    if os.environ.get("CI", "").strip().lower() in ("true", "1", "yes"):
         pytest.fail(f"real OpenGL is required under CI: {reason}")
     pytest.skip(f"real OpenGL (Mesa) unavailable: {reason}")
 
@@ -402,8 +402,7 @@ def test_spot_edge_is_visible(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def lecture_frames(tmp_path_factory):
-    _need(gl.glut_available())
-    _need(gl.gl_available())
+    _need(gl.glut_available())  # freeglut under Xvfb draws through GLX, not the headless GL
     work = tmp_path_factory.mktemp("lecture")
     return {clicks: gl.run_lecture(clicks, work) for clicks in ("LLLLLLL", "MRR", "RMLRML")}
 

@@ -4,12 +4,13 @@ Self-contained: depends only on numpy, PyOpenGL and ctypes (plus, for the
 GLUT programs, a C compiler, freeglut and ``xvfb-run``). Import it as
 ``tests.gl.reference`` or load it by path.
 
-Headless rendering goes through **OSMesa** (Mesa's off-screen library): this
-module sets ``PYOPENGL_PLATFORM=osmesa`` *before* it imports ``OpenGL``, unless
-the variable is already set (``egl`` selects the EGL backend instead: a
-surfaceless Mesa display with an explicitly chosen 8-bit RGBA config, drawing
-into framebuffer objects). PyOpenGL fixes its platform when it is first
-imported, so this module must be imported before anything else imports
+Headless rendering goes through **OSMesa** (Mesa's off-screen library) or
+**EGL** (a surfaceless Mesa display with an explicitly chosen 8-bit RGBA config,
+drawing into framebuffer objects), whichever this machine has
+(:func:`choose_platform`: OSMesa first; ``PYOPENGL_PLATFORM`` overrides, and
+``DIFFSHADE_GL_HIDE=osmesa`` tests the EGL path where both exist). The choice is
+made *before* this module imports ``OpenGL``: PyOpenGL fixes its platform when it is
+first imported, so this module must be imported before anything else imports
 ``OpenGL`` in the process; :func:`gl_available` says so if it was not.
 
 Public functions
@@ -91,8 +92,51 @@ from typing import Any
 import numpy as np
 
 _OPENGL_PREIMPORTED = "OpenGL" in sys.modules
-if not _OPENGL_PREIMPORTED:
-    os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+
+def _loadable(*names: str) -> str | None:
+    """The first of the shared libraries ``names`` (ctypes names, e.g. ``OSMesa``) that
+    loads here, or None."""
+    import ctypes.util
+
+    for name in names:
+        path = ctypes.util.find_library(name)
+        if path is None:
+            continue
+        try:
+            ctypes.CDLL(path)
+        except OSError:
+            continue
+        return path
+    return None
+
+
+def choose_platform() -> tuple[str, str]:
+    """PyOpenGL's platform for headless Mesa, and why: ``PYOPENGL_PLATFORM`` if set;
+    else OSMesa where libOSMesa loads, else EGL where Mesa's EGL vendor library loads
+    (a surfaceless display). ``DIFFSHADE_GL_HIDE=osmesa`` (or ``egl``) hides one, to test
+    the other where both are installed."""
+    given = os.environ.get("PYOPENGL_PLATFORM")
+    if given:
+        return given, "PYOPENGL_PLATFORM"
+    hidden = {x.strip().lower() for x in os.environ.get("DIFFSHADE_GL_HIDE", "").split(",")}
+    found = []
+    for platform, libs in (("osmesa", ("OSMesa",)), ("egl", ("EGL_mesa",))):
+        if platform in hidden:
+            found.append(f"{platform} hidden by DIFFSHADE_GL_HIDE")
+            continue
+        path = _loadable(*libs)
+        if path is not None:
+            return platform, f"{path} loads"
+        found.append(f"no {platform} library ({', '.join('lib' + x for x in libs)})")
+    return "osmesa", "; ".join(found)
+
+
+if _OPENGL_PREIMPORTED:
+    PLATFORM = (os.environ.get("PYOPENGL_PLATFORM", ""), "OpenGL was imported before")
+else:
+    PLATFORM = choose_platform()
+    os.environ["PYOPENGL_PLATFORM"] = PLATFORM[0]
 
 HERE = Path(__file__).resolve().parent
 LECTURE_C = HERE / "lecture.c"
@@ -402,16 +446,18 @@ def gl_available() -> tuple[bool, str]:
         )
     try:
         ctx = _context()
-        img, _ = render_gl(
-            {"viewport": {"width": 2, "height": 2}, "clear_color": [0.25, 0.5, 1.0, 1.0]},
-            np.zeros((0, 3)),
-            np.zeros((0, 3)),
-            np.zeros((0, 3), int),
-        )
-        if img[0, 0].tolist() != [64, 128, 255]:
-            return False, f"test clear read back {img[0, 0].tolist()}, not [64, 128, 255]"
-    except Exception as e:  # noqa: BLE001
-        return False, str(e)
+    except Exception as e:  # noqa: BLE001 - no library, no display, no context: not here
+        return False, f"{e} (platform {PLATFORM[0]}: {PLATFORM[1]})"
+    # With a context, everything else is this module's own code: a failure in it is a
+    # bug to report, not a reason to skip.
+    img, _ = render_gl(
+        {"viewport": {"width": 2, "height": 2}, "clear_color": [0.25, 0.5, 1.0, 1.0]},
+        np.zeros((0, 3)),
+        np.zeros((0, 3)),
+        np.zeros((0, 3), int),
+    )
+    if img[0, 0].tolist() != [64, 128, 255]:
+        raise RuntimeError(f"test clear read back {img[0, 0].tolist()}, not [64, 128, 255]")
     return True, f"{ctx.renderer} / {ctx.version} via {ctx.backend}"
 
 
