@@ -74,6 +74,9 @@ def test_model_selection_quick(quick_experiments):
     conf = np.array(meta["confusion_bic"])
     assert conf.shape == (4, 4) and conf.sum() == 4
     assert meta["accuracy"] == np.trace(conf) / 4
+    # The finding itself: the full run chose the generating model in 480 of 480 samples;
+    # of the quick run's 4 at least 3 (one miss allowed for the quick run's noise draw).
+    assert np.trace(conf) >= 3, meta["failures"]
     assert len(meta["failures"]) == 4 - np.trace(conf)
     findings = (out / "findings.md").read_text()
     assert findings.strip() == meta["findings"] and "chose the generating model" in findings

@@ -10,6 +10,7 @@ import optax
 import optimistix as optx
 import pytest
 from jax.test_util import check_grads
+from scipy import stats
 
 import diffshade as ds
 from diffshade import _engine, _fit, _params, _problem, _separable
@@ -198,7 +199,11 @@ def test_product_ambiguity_is_named(target):
 
 def test_calibration_of_standard_errors():
     """Gaussian noise sigma 0.01 (unclipped), 200 draws: the nominal 95% intervals
-    contain the truth between 90% and 99% of the time for each parameter."""
+    contain the truth between 90% and 99% of the time for each parameter (a binomial
+    99% interval is 0.91 to 0.99), and the mean squared error over the mean squared
+    standard error is 1 within its sampling interval (200 times it is chi-squared with
+    200 degrees of freedom where the errors are right: 0.77 to 1.27 at 99%), so
+    standard errors 1.3x too large (ratio 0.59) or too small (1.69) fail."""
     truth_scene = ds.Scene(
         viewport=ds.Viewport(48, 48),
         geometry=ds.Sphere(),
@@ -208,13 +213,18 @@ def test_calibration_of_standard_errors():
     truth = np.array([0.5, 0.4, 0.3, 0.3, 0.3, 0.3, 25.0])
     clean = np.asarray(ds.render(truth_scene))
     rng = np.random.default_rng(2024)
-    inside = []
+    inside, sq_error, sq_stderr = [], [], []
     for _ in range(200):
         r = ds.fit((truth_scene, clean + rng.normal(0, 0.01, clean.shape)), FREE)
         assert r.status == "successful"
         inside.append(np.abs(r.values - truth) <= 1.96 * r.errors)
+        sq_error.append((r.values - truth) ** 2)
+        sq_stderr.append(r.errors**2)
     coverage = np.mean(inside, axis=0)
     assert np.all(coverage >= 0.90) and np.all(coverage <= 0.99), coverage
+    ratio = np.mean(sq_error, axis=0) / np.mean(sq_stderr, axis=0)
+    low, high = stats.chi2.ppf([0.005, 0.995], 200) / 200
+    assert np.all((ratio > low) & (ratio < high)), (ratio, low, high)
 
 
 @pytest.mark.parametrize(
@@ -265,7 +275,10 @@ def test_other_optimistix_solvers_work(solver, target):
     r = ds.fit((start_from(STARTS[2]), target), FREE, solver, max_steps=3000)
     assert r.status in ("successful", "nonlinear_max_steps_reached")
     assert np.all(np.isfinite(r.values))
-    assert rel_error(r) < 0.05  # Adam may stop at its step cap before tight tolerances
+    # Measured (separable: the colors in closed form, the shininess iterated): 4.0e-13
+    # (indirect LM, L-BFGS), 3.7e-11 (nonlinear CG), 1.2e-8 (Adam, 344 steps).
+    bound = {"IndirectLevenbergMarquardt": 1e-10, "LBFGS": 1e-10, "NonlinearCG": 1e-9}
+    assert rel_error(r) < bound.get(type(solver).__name__, 1e-6)
 
 
 def test_residual_gradients_in_unconstrained_space(target):

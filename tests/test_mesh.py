@@ -130,9 +130,13 @@ def test_shared_edges_have_no_gaps_and_no_double_coverage():
     union, _, _ = raster(verts, [[0, 1, 2], [0, 3, 4]] + tris)
     covered = union >= 0
     assert np.array_equal(covered, counts == 1)
-    # The square's pixels with centers inside or on its top-left boundary: all of the
-    # 7x7 centers from 0.5 to 6.5 (x = 7.5 is a right edge, y = 7.5 a top... see below)
-    assert counts.sum() == covered.sum() and covered.sum() >= 36
+    # The square [0.5, 7.5]^2 holds the 8 x 8 pixel centers from 0.5 to 7.5. By the
+    # top-left rule its left (x = 0.5) and top (y = 7.5, row 0) boundaries count and its
+    # right (x = 7.5, column 7) and bottom (y = 0.5, row 7) ones do not: exactly 7 x 7.
+    want = np.zeros((8, 8), bool)
+    want[:7, :7] = True
+    assert counts.sum() == covered.sum() == 49
+    np.testing.assert_array_equal(covered, want)
 
 
 def test_top_left_rule():

@@ -4,7 +4,7 @@ What must hold (issue: meshes and parity):
 - coverage identical, apart from silhouette pixels whose centers lie within GL's
   sub-pixel precision (1/256 pixel) of a triangle edge, which are counted and bounded;
 - smooth shading: every 8-bit channel of every pixel both cover within 1 level of
-  Mesa's; float output within 1e-4;
+  Mesa's; float output within 1e-5 (measured 3.5e-6);
 - flat shading: the same, apart from pixels exactly on shared edges (counted, bounded).
 
 Mesa is needed: on a developer's machine these tests skip with the reason; under CI
@@ -26,7 +26,11 @@ from tests.gl import reference as gl  # before anything imports OpenGL (sets the
 
 BLACK = (0.0, 0.0, 0.0, 1.0)
 EDGE_TOLERANCE = 1.0 / 128  # a pixel center this close to an edge may go either way
-MAX_EDGE_PIXELS = 0.002  # at most this fraction of the covered pixels
+# Pixels that may differ (coverage, or more than 1 level), each within EDGE_TOLERANCE of
+# an edge: measured 0 in every scene on Mesa 22.3.6; 2 allow for a tie that another
+# CPU's float32 rounding of a window coordinate could decide the other way.
+MAX_DIFFERING = 2
+FLOAT_TOLERANCE = 1e-5  # float output, measured 3.5e-6 at most (the float32 pipeline)
 
 
 def _need(ok_reason):
@@ -311,13 +315,13 @@ def compare(scene, record_property, float_output=False):
     assert np.all(dist <= EDGE_TOLERANCE), (
         f"coverage differs {dist.max():.4f} px from any edge (allowed {EDGE_TOLERANCE})"
     )
-    assert len(differ) <= MAX_EDGE_PIXELS * n_cov + 2, stats
+    assert len(differ) <= MAX_DIFFERING, stats
     both = cov & cov_gl
     c = 1 if scene.channels == "mono" else 3
     if float_output:
         err = np.abs(ours[..., :c] - img_gl[..., :c].astype(np.float64))[both]
         stats["max_float_error"] = float(err.max())
-        assert err.max() <= 1e-4, stats
+        assert err.max() <= FLOAT_TOLERANCE, stats
         return stats
     level = np.abs(ds.to_8bit(ours[..., :c]).astype(int) - img_gl[..., :c].astype(int))[both]
     bad = level.max(-1) > 1
@@ -336,7 +340,7 @@ def compare(scene, record_property, float_output=False):
         assert np.all(on_edge), stats
     else:
         assert np.all(clip), stats
-    assert bad.sum() <= MAX_EDGE_PIXELS * n_cov + 2, stats
+    assert bad.sum() <= MAX_DIFFERING, stats
     return stats
 
 
@@ -587,7 +591,8 @@ def msaa_figures(scene):
             "max_edge_distance": float(dist.max()) if len(dist) else 0.0,
         }
         assert np.all(dist <= EDGE_TOLERANCE), fig["coverage_at_mesa_positions"]
-        assert len(differ) <= MAX_EDGE_PIXELS * cov_gl.sum() + 2, fig["coverage_at_mesa_positions"]
+        # Measured 4, 4 and 2 pixels (lecture, flat, perspective), all within 0.0007 px.
+        assert len(differ) <= 8, fig["coverage_at_mesa_positions"]
     return fig, info
 
 
