@@ -25,6 +25,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from . import _mesh  # noqa: F401  (registers the mesh geometries in GEOMETRIES)
 from ._scene import (
     GEOMETRIES,
     PROJECTIONS,

@@ -52,14 +52,15 @@ def count(text: str) -> int:
 
 
 def _render(args: argparse.Namespace) -> None:
+    out = Path(args.output)
+    if out.suffix.lower() not in (".exr", ".png"):
+        raise CommandError(f"-o {out}: the output must end in .exr or .png")
+    _start_jax(fits=False)
     import jax  # noqa: PLC0415
 
     import diffshade as ds  # noqa: PLC0415
 
     scene = ds.load_scene(args.scene)
-    out = Path(args.output)
-    if out.suffix.lower() not in (".exr", ".png"):
-        raise CommandError(f"-o {out}: the output must end in .exr or .png")
     t0 = time.perf_counter()
     image = jax.block_until_ready(ds.render(scene))
     t1 = time.perf_counter()
@@ -74,10 +75,8 @@ def _render(args: argparse.Namespace) -> None:
 
 
 def _demo(args: argparse.Namespace) -> None:
+    _start_jax()
     import jax  # noqa: PLC0415
-
-    jax.config.update("jax_enable_x64", True)
-    _enable_compile_cache()
     import numpy as np  # noqa: PLC0415
 
     import diffshade as ds  # noqa: PLC0415
@@ -146,6 +145,18 @@ def _short(v, digits: int = 3) -> str:
     )
 
 
+def _start_jax(fits: bool = True) -> None:
+    """Load JAX for a command, diffshade's XLA flags set first; a command that fits also
+    turns on 64-bit floats and the persistent compilation cache. The commands call it
+    after checking their arguments, so that ``--help`` and usage errors never load JAX."""
+    set_cpu_flags(warn=False)  # called from Python after JAX started: nothing to set
+    if fits:
+        import jax  # noqa: PLC0415
+
+        jax.config.update("jax_enable_x64", True)
+        _enable_compile_cache()
+
+
 def _enable_compile_cache() -> None:
     """JAX's persistent compilation cache, so that a second ``diffshade`` process on the
     same problem reuses the compiled solve (every compile is cached, however short)."""
@@ -163,15 +174,6 @@ def _enable_compile_cache() -> None:
 
 
 def _fit(args: argparse.Namespace) -> int:
-    import jax  # noqa: PLC0415
-
-    jax.config.update("jax_enable_x64", True)
-    _enable_compile_cache()
-    import diffshade as ds  # noqa: PLC0415
-
-    from ._batchfile import dumps  # noqa: PLC0415
-    from ._io import read_image_alpha  # noqa: PLC0415
-
     pairs = args.views
     if len(pairs) % 2 or not pairs:
         raise CommandError("give SCENE.json IMAGE pairs (one pair per view)")
@@ -180,6 +182,12 @@ def _fit(args: argparse.Namespace) -> int:
     weights = _per_view("--weight", args.weight, n)
     inputs = [*pairs, *(m for m in args.mask or [] if m != "alpha"), *(args.weight or [])]
     outputs = _outputs(args, n, inputs)  # checked before any work: a bad name fails fast
+    _start_jax()
+    import diffshade as ds  # noqa: PLC0415
+
+    from ._batchfile import dumps  # noqa: PLC0415
+    from ._io import read_image_alpha  # noqa: PLC0415
+
     views = []
     for k, (scene_path, image_path) in enumerate(zip(pairs[0::2], pairs[1::2], strict=True)):
         scene = ds.load_scene(scene_path)
@@ -390,10 +398,7 @@ def _structure_key(scene) -> str:
 
 
 def _fit_batch(args: argparse.Namespace) -> int:
-    import jax  # noqa: PLC0415
-
-    jax.config.update("jax_enable_x64", True)
-    _enable_compile_cache()
+    _start_jax()
     import numpy as np  # noqa: PLC0415
 
     import data_synth  # noqa: PLC0415
@@ -627,7 +632,6 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help (0) or a usage error (2, already printed)
         return int(e.code or 0)
-    set_cpu_flags(warn=False)  # called from Python after JAX started: nothing to set
     try:
         if getattr(args, "max_memory", None) is not None:
             from ._memory import set_max_memory  # noqa: PLC0415

@@ -1,0 +1,169 @@
+"""Start-up: ``import diffshade`` loads no dependency, ``diffshade --help`` and usage errors
+never load JAX, and each name loads only what it needs (checked in fresh processes, since
+this one has JAX loaded by ``conftest.py``)."""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import diffshade as ds
+
+REPO = Path(__file__).resolve().parents[1]
+HEAVY = ("jax", "numpy", "equinox", "optimistix", "lineax", "trimesh", "OpenImageIO", "skimage")
+
+# The public names; `from diffshade import X` and `ds.X` must keep working for each.
+PUBLIC = """
+BatchResult BoundedLevenbergMarquardt Candidate FitResult Footprints Fragments Frustum
+GlutSphere Icosphere ImageFileError Light LightModel Material MemoryLimitError Mesh MeshData
+MeshFragments MissingImageError NESTED Ortho Perspective Scene Selection Sphere Terms
+UVSphere Vec3 View Viewport cast default_solver fit fit_batch fragments lecture_diffuse
+lecture_ortho lecture_scene lighting load_scene make_solver max_memory read_image
+read_image_alpha read_image_scene render save_scene scene_from_dict scene_to_dict
+select_model set_cpu_flags set_max_memory shade srgb_to_linear to_8bit write_image
+""".split()
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
+    return env
+
+
+def _python(*args: str, timeout: int = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, *args],
+        cwd=REPO,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def _loaded_after(code: str) -> dict:
+    """Run ``code`` in a fresh process; which of :data:`HEAVY` it loaded, and ``result``
+    (a value the code left in a variable of that name)."""
+    script = (
+        "import json, sys\nresult = None\n"
+        + code
+        + f"\nprint(json.dumps({{'loaded': [m for m in {HEAVY!r} if m in sys.modules], "
+        "'result': result}))"
+    )
+    r = _python("-c", script)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_import_loads_no_dependency():
+    out = _loaded_after("import diffshade as ds\nresult = ds.__version__")
+    assert out["loaded"] == []
+    assert out["result"] == ds.__version__
+
+
+HELP = [["--help"], ["-h"], *[[c, "--help"] for c in ("render", "fit", "fit-batch", "demo")]]
+VIEW = ["fit", "--free", "material.diffuse", "s.json", "t.exr"]
+USAGE = [
+    [],  # no command
+    ["paint"],  # no such command
+    ["render", "s.json"],  # -o missing
+    ["fit", "s.json", "t.exr"],  # --free missing
+    ["fit-batch"],  # --dataset missing
+    [*VIEW, "--noise", "-1"],
+    [*VIEW, "--noise", "nan"],
+    [*VIEW, "--max-steps", "0"],
+    [*VIEW, "--solver", "newton"],
+    ["render", "s.json", "-o", "x.png", "--max-memory", "lots"],
+    ["fit-batch", "--dataset", "d", "--chunk", "1.5"],
+    # checked by the command, before it loads anything
+    ["render", "s.json", "-o", "x.tif"],
+    ["fit", "--free", "material.diffuse", "s.json"],  # a scene without its image
+    [*VIEW, "--write-fit", "f.tif"],
+    [*VIEW, "--mask", "a.png", "--mask", "b.png"],  # two masks for one view
+]
+
+
+@pytest.mark.parametrize(
+    "argv, status",
+    [(a, 0) for a in HELP] + [(a, 2) for a in USAGE],
+    ids=lambda x: (" ".join(x) or "(none)") if isinstance(x, list) else None,
+)
+def test_help_and_usage_errors_do_not_load_jax(argv, status):
+    code = (
+        "import contextlib, io\nfrom diffshade.cli import main\n"
+        "with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):"
+        f"\n    result = main({argv!r})"
+    )
+    out = _loaded_after(code)
+    assert out["result"] == status
+    assert out["loaded"] == []
+
+
+def test_python_m_diffshade_help_imports_no_jax():
+    r = _python("-X", "importtime", "-m", "diffshade", "--help")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("usage: diffshade")
+    modules = [
+        line.rsplit("|", 1)[1].strip()
+        for line in r.stderr.splitlines()
+        if line.startswith("import time:") and "|" in line
+    ]
+    assert "diffshade.cli" in modules
+    assert not [m for m in modules if m.split(".")[0] in HEAVY]
+
+
+def test_help_starts_within_a_third_of_a_second_of_python():
+    def seconds(*args: str) -> float:
+        t = time.perf_counter()
+        r = _python(*args)
+        assert r.returncode == 0, r.stderr
+        return time.perf_counter() - t
+
+    bare, help_ = [], []
+    for _ in range(5):  # interleaved, so that the machine's load falls on both alike
+        bare.append(seconds("-c", "pass"))
+        help_.append(seconds("-m", "diffshade", "--help"))
+    assert statistics.median(help_) - statistics.median(bare) < 0.3
+
+
+def test_render_loads_no_solver_mesh_or_image_library():
+    code = """
+import diffshade as ds
+image = ds.render(ds.Scene(viewport=ds.Viewport(8, 6)))
+scene = ds.scene_from_dict({"geometry": {"type": "glut_sphere"}})  # the mesh types known
+result = [list(image.shape), type(scene.geometry).__name__]
+"""
+    out = _loaded_after(code)
+    assert out["result"] == [[6, 8, 3], "GlutSphere"]
+    assert set(out["loaded"]) == {"jax", "numpy", "equinox"}
+
+
+def test_every_public_name():
+    assert sorted(ds.__all__) == sorted(PUBLIC)
+    assert set(PUBLIC) <= set(dir(ds))
+    ns: dict = {}
+    exec("from diffshade import *", ns)  # noqa: S102
+    assert set(PUBLIC) <= set(ns)
+    for name in PUBLIC:
+        value = getattr(ds, name)
+        assert value is ns[name]
+        owner = getattr(value, "__module__", None)
+        if owner is not None and owner.startswith("diffshade._"):
+            assert getattr(sys.modules[owner], name) is value
+
+
+def test_unknown_names_and_private_modules():
+    assert ds._fit is sys.modules["diffshade._fit"]  # a submodule as an attribute
+    with pytest.raises(AttributeError, match="no attribute 'rendr'"):
+        ds.rendr  # noqa: B018
+    with pytest.raises(AttributeError, match="no attribute '_nothing'"):
+        ds._nothing  # noqa: B018
+    with pytest.raises(ImportError):
+        exec("from diffshade import rendr", {})  # noqa: S102
