@@ -109,17 +109,22 @@ def main() -> None:
     if args.repeat < 1:
         p.error("--repeat must be >= 1")
 
+    load = [os.getloadavg()[0]]  # the shared machine's load, before and after
     if args.baseline:
         with _common.Baseline(args.baseline) as tree:
             times = measure({"this": _common.REPO, "baseline": tree}, args.repeat)
     else:
         times = measure({"this": _common.REPO}, args.repeat)
+    load.append(os.getloadavg()[0])
     medians = {
         label: {name: statistics.median(ts) for name, ts in by.items()}
         for label, by in times.items()
     }
     bare = medians["this"]["python -c pass"]
-    print(f"  fresh processes, medians of {args.repeat} (seconds; over = minus python -c pass):")
+    print(
+        f"  fresh processes, medians of {args.repeat} (seconds; over = minus python -c pass; "
+        f"load average {load[0]:.1f} before, {load[1]:.1f} after):"
+    )
     print(f"    {'':28s} {'this':>8s} {'over':>8s}" + ("  baseline     over" * bool(args.baseline)))
     for name, t in medians["this"].items():
         line = f"    {name:28s} {t:8.3f} {t - bare:+8.3f}"
@@ -140,6 +145,7 @@ def main() -> None:
         {
             **meta,
             "repeat": args.repeat,
+            "load_average_before_after": load,
             "commands": {n: " ".join(c) for n, c in commands(_common.REPO).items()},
             "seconds": times["this"],
             "median_seconds": medians["this"],
