@@ -8,11 +8,12 @@ the shared machine's load falls on all of them alike), and each one's difference
 ``python -c pass``. With ``--baseline COMMIT`` that commit's ``import diffshade`` and
 ``--help`` (a temporary ``git worktree``) are measured in the same rounds.
 
-Answer (2-core AMD EPYC, AVX2, Python 3.11.7, JAX 0.10.2, medians of 5;
-experiments/results/bench_startup.json): ``python -c pass`` 0.05 s, ``import diffshade``
-0.06 s, ``diffshade --help`` 0.11 s (0.06 s over ``python -c pass``: the target leaves
-0.3 s), ``import jax`` 2.7 s. At the commit before the lazy namespace (7779d10),
-``import diffshade`` took 3.6 s and ``--help`` 3.8 s: they loaded JAX and every module.
+Answer (2-core AMD EPYC, AVX2, Python 3.11.7, JAX 0.10.2, medians of 5, a shared
+machine at load average 7 to 9; experiments/results/bench_startup.json): ``python -c
+pass`` 0.06 s, ``import diffshade`` 0.07 s, ``diffshade --help`` 0.12 s (0.06 s over
+``python -c pass``; the target allows 0.3 s), ``import jax`` 2.9 s. At the commit before
+the lazy namespace (7779d10) ``import diffshade`` took 4.3 s and ``--help`` 4.2 s: both
+loaded JAX and every module.
 
 Run: ``python experiments/bench_startup.py [--repeat 5] [--baseline COMMIT]
 [--out FILE.json]``.
