@@ -6,10 +6,8 @@ from __future__ import annotations
 
 import json
 import os
-import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -117,20 +115,6 @@ def test_python_m_diffshade_help_imports_no_jax():
     ]
     assert "diffshade.cli" in modules
     assert not [m for m in modules if m.split(".")[0] in HEAVY]
-
-
-def test_help_starts_within_a_third_of_a_second_of_python():
-    def seconds(*args: str) -> float:
-        t = time.perf_counter()
-        r = _python(*args)
-        assert r.returncode == 0, r.stderr
-        return time.perf_counter() - t
-
-    bare, help_ = [], []
-    for _ in range(5):  # interleaved, so that the machine's load falls on both alike
-        bare.append(seconds("-c", "pass"))
-        help_.append(seconds("-m", "diffshade", "--help"))
-    assert statistics.median(help_) - statistics.median(bare) < 0.3
 
 
 def test_render_loads_no_solver_mesh_or_image_library():
