@@ -3,11 +3,27 @@
 Set before JAX starts its backend (nothing has computed yet when pytest imports this).
 """
 
+import atexit
 import os
+import shutil
+import tempfile
 
 import pytest
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+# One persistent compilation cache for the session and the commands it runs (the same
+# programs compile once, not once per process); a fresh folder per session, so that a
+# run's times do not depend on an earlier run. The experiments' runs measure compile
+# times and go without it (tests/experiment_runs.py).
+_CACHE = tempfile.mkdtemp(prefix="diffshade-test-jax-cache-")
+os.environ.update(
+    JAX_COMPILATION_CACHE_DIR=_CACHE,
+    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+    JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+    DIFFSHADE_CACHE=_CACHE,
+)
+atexit.register(shutil.rmtree, _CACHE, True)
 
 import jax  # noqa: E402
 
@@ -16,6 +32,9 @@ from tests.gl import reference as gl_reference  # noqa: E402  (before anything i
 
 ds.set_cpu_flags()
 jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 @pytest.fixture(scope="session")

@@ -24,6 +24,8 @@ class Started:
     def __init__(self, script: str, out: Path, *args: str, quick: bool = True) -> None:
         env = dict(os.environ)
         env.pop("XLA_FLAGS", None)  # the script sets diffshade's own flags
+        for name in ("JAX_COMPILATION_CACHE_DIR", "DIFFSHADE_CACHE"):
+            env.pop(name, None)  # it measures compile times: no shared cache
         command = [sys.executable, str(EXPERIMENTS / script), *(["--quick"] if quick else [])]
         self.script, self.out = script, out
         self.process = subprocess.Popen(
