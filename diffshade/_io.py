@@ -143,14 +143,7 @@ def scene_from_dict(d: dict, *, base: str | os.PathLike | None = None) -> Scene:
     base = None if base is None else os.fspath(base)
     _check_keys("scene", d, Scene.keys)
     kw: dict[str, Any] = {}
-    for key in (
-        "shade_model",
-        "specular_model",
-        "channels",
-        "clamp",
-        "normalize",
-        "samples_per_pixel",
-    ):
+    for key in Scene.switches:
         if key in d:
             kw[key] = d[key]
     if "viewport" in d:

@@ -589,17 +589,21 @@ class Scene(eqx.Module):
     normalize: bool | str = eqx.field(static=True)
     samples_per_pixel: int = eqx.field(static=True)
 
-    keys: ClassVar[tuple[str, ...]] = (
-        "viewport",
-        "clear_color",
-        "projection",
-        "modelview",
+    # The static switches, as JSON keys and constructor arguments.
+    switches: ClassVar[tuple[str, ...]] = (
         "shade_model",
         "specular_model",
         "channels",
         "clamp",
         "normalize",
         "samples_per_pixel",
+    )
+    keys: ClassVar[tuple[str, ...]] = (
+        "viewport",
+        "clear_color",
+        "projection",
+        "modelview",
+        *switches,
         "light_model",
         "lights",
         "material",
