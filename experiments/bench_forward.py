@@ -11,7 +11,8 @@ runs in its own process (XLA reads them once, at start-up): diffshade's
 ``CPU_FLAGS`` and XLA's defaults.
 
 Run: ``python experiments/bench_forward.py [--size 512] [--repeat 30] [--out FILE.json]``.
-The numbers in the README came from this script on the project's 2-core machine.
+The README's forward table is written from experiments/results/bench_forward.json by
+experiments/readme_tables.py.
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -28,7 +28,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from _common import median_time  # noqa: E402
+from _common import hardware, median_time, versions, write_json  # noqa: E402
 
 
 def scene_for(size: int):
@@ -293,18 +293,9 @@ def main() -> None:
                     best[k] = min(best[k], v)
     report(results, args.size)
     if args.out:
-        meta = {
-            "machine": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(),
-            "python": platform.python_version(),
-        }
-        import jax  # noqa: PLC0415
-
-        meta["jax"] = jax.__version__
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(
-            json.dumps({"meta": meta, "size": args.size, "results": results}, indent=2)
-        )
+        # Each configuration ran with its own XLA_FLAGS (in "xla_flags"), not this process's.
+        meta = {"hardware": hardware(), "versions": versions(), "xla_flags": configs}
+        write_json(args.out, {**meta, "size": args.size, "results": results})
 
 
 if __name__ == "__main__":

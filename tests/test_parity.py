@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 import diffshade as ds  # noqa: I001
+from experiments._common import hardware
 from tests.gl import reference as gl  # before anything imports OpenGL (sets the platform)
 
 BLACK = (0.0, 0.0, 0.0, 1.0)
@@ -457,17 +458,6 @@ MSAA_SCENES = ("lecture", "flat", "perspective")  # smooth ortho 500x500, flat, 
 WHITE = {"emission": 1.0, "ambient": 0.0, "diffuse": 0.0, "specular": 0.0}  # coverage only
 
 
-def _cpu_model():
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name":
-                return value.strip()
-    except OSError:
-        pass
-    return None
-
-
 def _grid_cells(positions, k=4):
     """Mesa's sample positions (pixel fractions, y up) as cells ``(row from the top,
     column)`` of diffshade's k x k footprint grid, or ``None`` if one is off the grid."""
@@ -643,8 +633,7 @@ def test_msaa_4x_against_footprints(mesa, tmp_path_factory, record_property):
             "samples": info["samples"],
             "sample_positions": info["sample_positions"],
             "sample_positions_note": "pixel fractions from the lower-left corner, y up",
-            "cpu_model": _cpu_model(),
-            "cpu_count": os.cpu_count(),
+            "hardware": hardware(),
             "test_seconds": round(seconds, 2),
             "scenes": figures,
         },
