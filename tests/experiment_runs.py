@@ -38,8 +38,10 @@ class Started:
         )
         self._result: subprocess.CompletedProcess | None = None
 
-    def result(self, timeout: int = 400) -> subprocess.CompletedProcess:
-        """The finished run; fails the test on a non-zero exit or a timeout."""
+    def result(self, timeout: int = 1200) -> subprocess.CompletedProcess:
+        """The finished run; fails the test on a non-zero exit or a timeout (20 minutes:
+        a quick run takes about 2 alone, and measured 6 on this 2-core machine while
+        other jobs kept it at a load of 10)."""
         if self._result is None:
             try:
                 stdout, stderr = self.process.communicate(timeout=timeout)
@@ -57,7 +59,7 @@ class Started:
 
 
 def run_script(
-    script: str, out: Path, *args: str, quick: bool = True, timeout: int = 400
+    script: str, out: Path, *args: str, quick: bool = True, timeout: int = 1200
 ) -> subprocess.CompletedProcess:
     """Run ``experiments/SCRIPT [--quick] --out OUT ARGS`` to the end."""
     return Started(script, out, *args, quick=quick).result(timeout)
