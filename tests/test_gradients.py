@@ -235,7 +235,7 @@ def test_gradient_wrt_every_scene_leaf_is_finite():
 
 def kink_cases():
     """(name, scene, points, normals) at the kinks of the model."""
-    s45 = (2**-0.5, 0.0, -(2**-0.5))
+    s45 = (1.0, 0.0, -1.0)  # n.H = 0 exactly (products of 1s); with 2^-0.5 rounding left 1e-17
     mat = lambda s: ds.Material(specular=(1, 1, 1), diffuse=(0.5, 0.5, 0.5), shininess=s)  # noqa: E731
     cases = []
     for s in (0.0, 0.5, 1.0, 25.0):
@@ -248,7 +248,7 @@ def kink_cases():
                 [0, 0, 1],
             )
         )
-        # n.H = 0 with n.L > 0: L = x, V = z, H = (x + z)/sqrt2, n = (x - z)/sqrt2
+        # n.H = 0 with n.L > 0: L = x, V = z, H = (x + z)/sqrt2, n = x - z (not unit)
         cases.append(
             (
                 f"n.H=0,s={s}",
@@ -257,12 +257,12 @@ def kink_cases():
                 s45,
             )
         )
-        # R.V = 0 for the mirror model
+        # R.V = 0 for the mirror model: L = n = x, so R = x, perpendicular to V = z
         cases.append(
             (
                 f"R.V=0,s={s}",
                 ds.Scene(
-                    lights=[ds.Light(position=(1, 0, 1, 0))],
+                    lights=[ds.Light(position=(1, 0, 0, 0))],
                     material=mat(s),
                     specular_model="phong",
                 ),
