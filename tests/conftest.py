@@ -73,3 +73,14 @@ def pytest_report_header(config):
         + (f"GL_RENDERER {what}" if ok else f"unavailable: {what}"),
         f"GLUT programs: {'yes' if glut_ok else 'no'} ({glut_why})",
     ]
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark the tests listed in ``tests/slow.txt`` (measured, ``tests/mark_slow.py``) as
+    ``slow``: ``pytest -m "not slow"`` is the fast suite."""
+    from tests.mark_slow import LIST, read
+
+    slow = set(read(LIST))
+    for item in items:
+        if item.nodeid in slow:
+            item.add_marker(pytest.mark.slow)
