@@ -82,5 +82,7 @@ def pytest_collection_modifyitems(config, items):
 
     slow = set(read(LIST))
     for item in items:
-        if item.nodeid in slow:
+        # The experiments' quick runs start together for whichever of their tests comes
+        # first, so that test's own time says nothing: they are all slow.
+        if item.nodeid in slow or "quick_experiments" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.slow)

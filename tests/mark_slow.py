@@ -52,7 +52,10 @@ def main(argv: list[str] | None = None) -> int:
     # Listed tests the report does not hold (run apart, or deselected) stay listed.
     slow |= {t for t in read(LIST) if t not in seen}
     slow = sorted(slow)
-    header = f"# tests that took {args.seconds:g} s or more in a full run (tests/mark_slow.py)\n"
+    header = (
+        "# tests marked slow: each took --seconds or more in a run that tests/mark_slow.py\n"
+        "# read (2 s in a full run, 3 s in a run of the fast suite); listed tests stay listed\n"
+    )
     LIST.write_text(header + "".join(f"{t}\n" for t in slow))
     print(f"{len(slow)} slow tests written to {LIST}")
     return 0
