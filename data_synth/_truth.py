@@ -79,9 +79,11 @@ def _put(owner: dict, key: str, value: Any, name: str) -> None:
 
 
 def with_truth(scene: ds.Scene, truth: dict[str, Any]) -> ds.Scene:
-    """``scene`` with the parameters of ``truth`` set (in ``scene``'s float precision)."""
+    """``scene`` with the parameters of ``truth`` set (in ``scene``'s float precision); a
+    mesh keeps the folder its relative path is resolved against."""
     d = ds.scene_to_dict(scene)
     for name, value in truth.items():
         owner, key = _slot(d, name)
         _put(owner, key, value, name)
-    return ds.cast(ds.scene_from_dict(d), scene.dtype)
+    base = getattr(scene.geometry, "base", None)
+    return ds.cast(ds.scene_from_dict(d, base=base), scene.dtype)

@@ -16,14 +16,20 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 # programs compile once, not once per process); a fresh folder per session, so that a
 # run's times do not depend on an earlier run. The experiments' runs measure compile
 # times and go without it (tests/experiment_runs.py).
-_CACHE = tempfile.mkdtemp(prefix="diffshade-test-jax-cache-")
+# Under pytest-xdist the workers inherit the controller's environment and share its
+# folder; the process that made it removes it.
+if os.environ.get("PYTEST_XDIST_WORKER") and os.environ.get("DIFFSHADE_TEST_CACHE"):
+    _CACHE = os.environ["DIFFSHADE_TEST_CACHE"]
+else:
+    _CACHE = tempfile.mkdtemp(prefix="diffshade-test-jax-cache-")
+    atexit.register(shutil.rmtree, _CACHE, True)
 os.environ.update(
+    DIFFSHADE_TEST_CACHE=_CACHE,
     JAX_COMPILATION_CACHE_DIR=_CACHE,
     JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
     JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
     DIFFSHADE_CACHE=_CACHE,
 )
-atexit.register(shutil.rmtree, _CACHE, True)
 
 import jax  # noqa: E402
 
@@ -84,5 +90,10 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         # The experiments' quick runs start together for whichever of their tests comes
         # first, so that test's own time says nothing: they are all slow.
-        if item.nodeid in slow or "quick_experiments" in getattr(item, "fixturenames", ()):
+        experiments = "quick_experiments" in getattr(item, "fixturenames", ())
+        if item.nodeid in slow or experiments:
             item.add_marker(pytest.mark.slow)
+        if experiments:
+            # One worker runs them all under pytest-xdist (--dist loadgroup), so that the
+            # quick runs start once.
+            item.add_marker(pytest.mark.xdist_group("quick_experiments"))

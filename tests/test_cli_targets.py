@@ -130,6 +130,12 @@ def test_mesh_paths_are_relative_to_the_scene_file(tmp_path, monkeypatch):
     # and a saved file beside no mesh names where it looked
     with pytest.raises(ValueError, match=r"no such file: m.obj \(looked for .*B.m.obj\)"):
         ds.load_scene(elsewhere / "saved.json")
+    # A dataset's scene with its truth set keeps the folder too.
+    import data_synth
+
+    truth = data_synth.with_truth(there, {"material.diffuse": [0.3, 0.3, 0.3]})
+    assert truth.geometry.file == folder / "m.obj"
+    assert 0.1 < float(np.asarray(ds.render(truth)).max()) < want.max()
     # An absolute path stays as it is, whatever the base.
     absolute = ds.Mesh(str(folder / "m.obj"), base=str(elsewhere))
     assert absolute.file == folder / "m.obj"
