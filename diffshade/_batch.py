@@ -285,6 +285,8 @@ def fit_batch(
     round_steps: int = ROUND_STEPS,
     tolerance: float = 0.1,
     dtype: Any = None,
+    exclude_edges: bool = False,
+    luminance: bool = False,
 ) -> BatchResult:
     """Fit B items at once. The inputs are those of :func:`diffshade.fit`, batched:
 
@@ -306,11 +308,15 @@ def fit_batch(
     - ``round_steps``: the step budget of the first round; the items still going after
       it continue, compacted, in a second round (see the module docstring and
       :data:`ROUND_STEPS`).
+    - ``exclude_edges``, ``luminance``: as for :func:`diffshade.fit`, for every item.
     """
     views = _as_views(views)
     check_options(noise, max_steps, tolerance)
     check_count("starts", starts)
     check_count("round_steps", round_steps)
+    for name, value in (("exclude_edges", exclude_edges), ("luminance", luminance)):
+        if not isinstance(value, bool):
+            raise ValueError(f"{name}: expected True or False, got {value!r}")
     dtype = jnp.result_type(float) if dtype is None else dtype
     first = views[0].scene
     params = resolve(first, free)
@@ -356,7 +362,16 @@ def fit_batch(
     templates = []
     quantum = 0.0
     for k, v in enumerate(views):
-        scene, frags, t, w, q = _prepare(k, v, dtype, exclude_saturated, False, batch=True)
+        scene, frags, t, w, q = _prepare(
+            k,
+            v,
+            dtype,
+            exclude_saturated,
+            False,
+            batch=True,
+            exclude_edges=exclude_edges,
+            luminance=luminance,
+        )
         quantum = max(quantum, q)
         sqrt_w = np.sqrt(w)
         templates.append(

@@ -350,6 +350,29 @@ def test_mono_scene_with_a_colored_target_is_an_error_naming_the_options():
                luminance=True)  # fmt: skip
 
 
+def test_fit_batch_takes_the_same_edge_and_channel_options():
+    """fit_batch leaves out the same edge pixels and fits the same luminance as ds.fit:
+    two colored targets (the hand-computed Rec. 709 luminance of each), edges out."""
+    rgb = np.asarray(ds.render(ds.Scene(**{**_fields(mono()), "channels": "rgb"})))
+    tints = np.array([[1.0, 0.8, 0.6], [0.2, 0.9, 0.4]])
+    images = np.stack([rgb * t for t in tints])
+    with pytest.raises(ValueError, match=r"channels differ.*luminance"):
+        ds.fit_batch([(mono(diffuse=0.3), images)], "material.diffuse")
+    batch = ds.fit_batch(
+        [(mono(diffuse=0.3), images)], "material.diffuse", luminance=True, exclude_edges=True
+    )
+    for i, t in enumerate(tints):
+        one = ds.fit((mono(diffuse=0.3), images[i]), "material.diffuse", luminance=True,
+                     exclude_edges=True)  # fmt: skip
+        want = 0.5 * float(np.dot([0.2126, 0.7152, 0.0722], t))
+        assert abs(batch.values[i, 0] - want) < 1e-6
+        covered = np.asarray(ds.fragments(mono()).covered)
+        kept = int(np.sum(covered & ~edge_pixels(mono())))
+        assert batch.results[i].residuals == one.residuals == kept < int(covered.sum())
+    with pytest.raises(ValueError, match="exclude_edges: expected True or False"):
+        ds.fit_batch([(mono(), images)], "material.diffuse", exclude_edges="yes")
+
+
 def test_rgb_scene_with_a_one_channel_target_needs_gray_colors():
     target = np.asarray(ds.render(mono()))  # (H, W, 1)
     gray = ds.Scene(**{**_fields(mono(diffuse=0.3)), "channels": "rgb"})
