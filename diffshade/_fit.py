@@ -53,6 +53,7 @@ from ._params import (
     resolve,
 )
 from ._problem import View, _Problem, _unconstrained, _View
+from ._reduce import reduce_view
 from ._render import fragments as compute_fragments
 from ._report import FitResult, _rtol, _summarize, _target_eps, report, rounding_floor
 from ._scene import Scene, cast
@@ -264,6 +265,7 @@ def _prepare_view(
             frags=frags,
             target=jnp.asarray(target, dtype),
             sqrt_w=jnp.asarray(np.sqrt(weight), dtype),
+            reduced=reduce_view(scene, frags, target, weight, dtype),
         ),
         quantum,
     )
@@ -315,8 +317,14 @@ def fit(
       ``optx.Dogleg``, ``optx.BFGS``, ``optx.OptaxMinimiser(optax.adam(1e-2), ...)``.
     - ``noise``: the images' noise standard deviation, if known; otherwise estimated
       from the residuals (and never below the images' quantization).
-    - ``separable``: ``"auto"`` (closed-form colors where that applies), ``True``
-      (require it) or ``False`` (the plain solve over all parameters).
+    - ``separable``: ``"auto"`` (closed-form colors where that applies, but for meshes
+      lit per vertex: see below), ``True`` (require it) or ``False`` (the plain solve
+      over all parameters). Where every view is a mesh under flat or smooth shading
+      with GL_SINGLE_COLOR, the image is linear in the clamped vertex colors, and the
+      plain solve runs on an equivalent problem with one residual per visible vertex
+      and channel (``_reduce``: the same steps as on the pixels, at a cost per step
+      proportional to the vertices); ``"auto"`` then takes it, since the clamp at the
+      vertices that a highlight saturates breaks the closed form anyway.
     - ``exclude_saturated``: leave out channels of pixels whose target is at the clamp
       (while the scene clamps): they do not say how far past 1 the model is.
     - ``srgb``: decode sRGB-encoded 8-bit targets (photographs) to linear values first;
@@ -394,6 +402,8 @@ def fit(
         linear=colors,
         log=not isinstance(solver, BoundedLevenbergMarquardt),
     )
+    if separable == "auto" and all(v.reduced is not None for v in problem.views):
+        use_separable = False  # per vertex (see the docstring)
     quantum = max(p[1] for p in prepared)
     u0 = jnp.asarray(
         _unconstrained(params, jnp.asarray(initial(first, params), dtype), problem.log), dtype

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 
 from ._geometry import Footprints, Fragments, MeshFragments
 from ._params import Param, inject, lower_bound, split, to_natural, to_unconstrained
+from ._reduce import Reduced, reduced_residuals
 from ._render import background, shade_samples
 from ._scene import Scene
 
@@ -36,6 +37,8 @@ class _View(eqx.Module):
     frags: Fragments | MeshFragments | Footprints
     target: jax.Array
     sqrt_w: jax.Array
+    # The per-vertex form of the view's residuals, for the solve (``_reduce``).
+    reduced: Reduced | None = None
 
 
 class _Problem(eqx.Module):
@@ -67,6 +70,21 @@ def _residuals(theta: jax.Array, problem: _Problem) -> jax.Array:
     return jnp.concatenate(out)
 
 
+def _solve_residuals(theta: jax.Array, problem: _Problem) -> jax.Array:
+    """What the plain solve minimizes: the pixel residuals, or for a view with a
+    per-vertex form its ``k`` reduced residuals (the same sum of squares but for a
+    constant, the same ``J^T J`` and ``J^T r``)."""
+    out = []
+    for v in problem.views:
+        scene = inject(v.scene, problem.params, theta)
+        if v.reduced is not None:
+            out.append(reduced_residuals(v.reduced, scene, v.frags))
+        else:
+            color, _ = _model(v, scene)
+            out.append((v.sqrt_w * (color - v.target)).reshape(-1))
+    return jnp.concatenate(out)
+
+
 def _natural(params: Sequence[Param], u: jax.Array, log: bool = False) -> jax.Array:
     return jnp.concatenate(
         [to_natural(p, x, log) for p, x in zip(params, split(params, u), strict=True)]
@@ -86,7 +104,7 @@ def _lower(params: Sequence[Param], log: bool, dtype: Any) -> jax.Array:
 
 
 def _plain_residuals(u: jax.Array, problem: _Problem) -> jax.Array:
-    return _residuals(_natural(problem.params, u, problem.log), problem)
+    return _solve_residuals(_natural(problem.params, u, problem.log), problem)
 
 
 def jacobian(theta: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:

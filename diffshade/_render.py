@@ -136,6 +136,32 @@ def _light(scene: Scene, P: Vec3, n: Vec3, material: Material) -> tuple[Array, T
     return color, terms
 
 
+def _lit_vertices(scene: Scene, frags: MeshFragments) -> tuple[tuple, tuple | None]:
+    """Each side's vertex colors ``(primary, secondary)`` and terms: the front, and the
+    back under two-sided lighting (None otherwise)."""
+
+    def side(normal: Vec3, material: Material) -> tuple:
+        terms = lighting_terms(
+            frags.position,
+            normal,
+            material,
+            scene.lights,
+            scene.light_model,
+            specular_model=scene.specular_model,
+            channels=scene.channels,
+        )
+        colors = vertex_colors(
+            terms, clamp=scene.clamp, color_control=scene.light_model.color_control
+        )
+        return colors, terms
+
+    front = side(frags.normal, scene.material)
+    if not scene.light_model.two_side:
+        return front, None
+    material = scene.material if scene.back_material is None else scene.back_material
+    return front, side(-frags.normal, material)
+
+
 def _shade_mesh(scene: Scene, frags: MeshFragments) -> tuple[Array, Terms]:
     """Light the vertices (colors clamped per vertex), then interpolate per pixel
     (GL_SMOOTH) or take the provoking vertex (GL_FLAT); primary and secondary colors
@@ -152,29 +178,25 @@ def _shade_mesh(scene: Scene, frags: MeshFragments) -> tuple[Array, Terms]:
             + (w[2][:, None] * values[v[2]])
         )
 
-    def side(normal: Vec3, material: Material) -> tuple:
-        terms = lighting_terms(
-            frags.position,
-            normal,
-            material,
-            scene.lights,
-            scene.light_model,
-            specular_model=scene.specular_model,
-            channels=scene.channels,
-        )
-        colors = vertex_colors(
-            terms, clamp=scene.clamp, color_control=scene.light_model.color_control
-        )
-        return jax.tree.map(at_pixels, (colors, terms))
-
-    out = side(frags.normal, scene.material)
-    if scene.light_model.two_side:
-        material = scene.material if scene.back_material is None else scene.back_material
-        back = side(-frags.normal, material)
+    front, back = _lit_vertices(scene, frags)
+    out = jax.tree.map(at_pixels, front)
+    if back is not None:
         flip = frags.back[:, None]
-        out = jax.tree.map(lambda f, b: jnp.where(flip, b, f), out, back)
+        out = jax.tree.map(lambda f, b: jnp.where(flip, b, f), out, jax.tree.map(at_pixels, back))
     (primary, secondary), terms = out
     return color_sum(primary, secondary, clamp=scene.clamp), terms
+
+
+def vertex_slots(scene: Scene, frags: MeshFragments) -> Array:
+    """The clamped colors ``(M, c)`` that a mesh lit per vertex under GL_SINGLE_COLOR
+    interpolates: one per vertex, and under two-sided lighting the back colors after
+    them (``M = 2V``). Each pixel is a convex combination of these (:func:`_shade_mesh`)."""
+    front, back = _lit_vertices(scene, frags)
+    if front[0][1] is not None:
+        raise ValueError("vertex_slots: GL_SEPARATE_SPECULAR_COLOR sums two colors per pixel")
+    if back is None:
+        return front[0][0]
+    return jnp.concatenate([front[0][0], back[0][0]])
 
 
 def shade_samples(

@@ -10,7 +10,9 @@ arrays, and Adam (optax, at most 5000 steps, jitted), to the same error or to th
 error Adam reaches within its cap. Also: compile times, and a second ``diffshade fit``
 process on the same problem reusing compiled code from JAX's persistent cache. And a
 term the image lacks (``bench_bounds``): a Lambert target fitted with specular and
-shininess free, against the diffuse-only fit, and ``ds.select_model`` on it.
+shininess free, against the diffuse-only fit, and ``ds.select_model`` on it. And the
+demo's fit (``bench_demo``): a smooth-shaded glut sphere, solved per vertex and on the
+pixels.
 
 Run: ``python experiments/bench_fit.py [--size 128] [--repeat 15] [--out FILE.json]``.
 """
@@ -181,6 +183,44 @@ def bench_bounds(ds, size, repeat):
     return out
 
 
+DEMO_FREE = "material.diffuse,material.specular,material.shininess"
+
+
+def bench_demo(ds, repeat):
+    """The demo's fit (``diffshade demo``: the lecture's glut sphere, smooth, 500x500,
+    from its perturbed start): per vertex (the default), and on the pixels as before,
+    plain and separable-then-plain (``_reduce`` switched off for those two)."""
+    import diffshade._fit as fit_module  # noqa: PLC0415
+
+    truth = ds.lecture_scene()
+    image = np.asarray(ds.render(truth))
+    material = ds.Material(diffuse=(0.7, 0.35, 0.6), specular=(0.6, 0.8, 1.3), shininess=40.0)
+    start = ds.lecture_scene(material=material)
+    want = np.array([0.5] * 3 + [1.0] * 3 + [25.0])
+    reduce_view = fit_module.reduce_view
+    out = {}
+    for label, kw, per_vertex in (
+        ("per vertex (default)", {}, True),
+        ("pixels, plain", {"separable": False}, False),
+        ("pixels, separable then plain", {"separable": True}, False),
+    ):
+        fit_module.reduce_view = reduce_view if per_vertex else (lambda *a, **k: None)
+        try:
+            first = ds.fit((start, image), DEMO_FREE, **kw)
+            runs = [ds.fit((start, image), DEMO_FREE, **kw) for _ in range(repeat)]
+        finally:
+            fit_module.reduce_view = reduce_view
+        r = runs[-1]
+        out[label] = {
+            "seconds": float(np.median([x.seconds for x in runs])),
+            "solve_seconds_first": first.seconds,
+            "steps": r.steps,
+            "method": r.method,
+            "error": float(np.max(np.abs(r.values / want - 1))),
+        }
+    return out
+
+
 def bench_scipy(target, size, repeat):
     import scipy.optimize as so  # noqa: PLC0415
 
@@ -327,6 +367,7 @@ def main() -> None:
     results.update(bench_adam(ds, target, args.size))
     cache = bench_cache(ds, target, args.size)
     bounds = bench_bounds(ds, args.size, args.repeat)
+    demo = bench_demo(ds, max(3, args.repeat // 3))
     default = results["diffshade default fit"]
     print(
         f"fit benchmark: {args.size}x{args.size} analytic sphere, 7 free parameters, "
@@ -365,11 +406,28 @@ def main() -> None:
         f"a fresh process {first_sel:.2f} s, {first_sel / first_fit:.2f}x that candidate's "
         "first fit"
     )
+    print(
+        "  the demo's fit (glut sphere, smooth, 500x500), warm solves (medians), against the "
+        f"{args.size}x{args.size} analytic default solve:"
+    )
+    for label, x in demo.items():
+        print(
+            f"    {label:30s} {1e3 * x['seconds']:8.2f} ms  "
+            f"{x['seconds'] / default['seconds']:6.1f}x; {x['steps']} steps, error "
+            f"{x['error']:.1e} ({x['method']})"
+        )
     if args.out:
         meta = {"hardware": _common.hardware(), "versions": _common.versions()}
         _common.write_json(
             args.out,
-            {**meta, "size": args.size, "results": results, "cache": cache, "bounds": bounds},
+            {
+                **meta,
+                "size": args.size,
+                "results": results,
+                "cache": cache,
+                "bounds": bounds,
+                "demo": demo,
+            },
         )
 
 

@@ -245,7 +245,28 @@ def bench_fit(d: dict[str, Any]) -> str:
             f"largest candidate, and a first call in a fresh process {fresh_select:.1f} s, "
             f"{fresh_select / fresh_fit:.1f}x that candidate's first fit."
         ),
+        *([_demo_paragraph(d)] if "demo" in d else []),
         machine(d, "bench_fit"),
+    )
+
+
+def _demo_paragraph(d: dict[str, Any]) -> str:
+    m = d["demo"]
+    base = d["results"]["diffshade default fit"]["seconds"]
+    fast, plain, sep = (
+        m["per vertex (default)"],
+        m["pixels, plain"],
+        m["pixels, separable then plain"],
+    )
+    n = d["size"]
+    return para(
+        "The demo's fit (`bench_demo`: the lecture's glut sphere, smooth shading, 500x500, "
+        "diffuse, specular and shininess from the demo's start) is solved per vertex: "
+        f"{fast['steps']} steps and {fast['seconds'] * 1e3:.1f} ms "
+        f"({fast['seconds'] / base:.1f}x the {n}x{n} analytic solve above; error "
+        f"{sci(fast['error'])}), against {plain['seconds'] * 1e3:.0f} ms for the same "
+        f"{plain['steps']} steps on the pixels and {sep['seconds'] * 1e3:.0f} ms in "
+        f"{sep['steps']} steps for the separable solve finished by the plain one."
     )
 
 

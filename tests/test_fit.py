@@ -112,7 +112,7 @@ def test_a_saturated_gouraud_highlight_goes_on_with_the_plain_solve(glut_target,
     """The lecture's highlight saturates vertices of the glut sphere, so the closed form
     does not hold at the solution: the fit goes on with the plain solve from the separable
     result, without a second separable solve from a shininess scan (it would end at the
-    same clamp)."""
+    same clamp). By default ("auto") such a mesh is solved per vertex, plainly."""
     s, img = glut_target
     calls = []
     real = _engine._solve_separable
@@ -122,9 +122,13 @@ def test_a_saturated_gouraud_highlight_goes_on_with_the_plain_solve(glut_target,
         geometry=s.geometry,
         viewport=s.viewport,
     )
-    r = ds.fit((start, img), FREE)
+    r = ds.fit((start, img), FREE, separable=True)
     assert r.method == "separable, then plain" and len(calls) == 1
     assert r.status == "successful" and rel_error(r) <= 1e-6, r.values
+    # "auto" solves a mesh lit per vertex per vertex, with the plain solve.
+    auto = ds.fit((start, img), FREE)
+    assert auto.method == "plain" and len(calls) == 1
+    assert auto.status == "successful" and rel_error(auto) <= 1e-6, auto.values
 
 
 def test_recovers_from_an_8bit_png(glut_target, tmp_path):
