@@ -51,14 +51,20 @@ def test_a_changed_figure_changes_the_readme(results, capsys):
     def slower(d):
         d["results"]["diffshade default fit"]["seconds"] = 0.0123
 
+    committed = json.loads((out / "bench_fit.json").read_text())["results"]
+    default, plain = committed["diffshade default fit"], committed["diffshade plain solve"]
     _edit(out / "bench_fit.json", slower)
     capsys.readouterr()
     assert tables.main(["--check", "--readme", str(readme), "--results", str(out)]) == 1
     shown = capsys.readouterr().out
-    row = "| `ds.fit` default (bounded LM, separable) | {} ms, 5 steps | 1.0x | 4e-13 |"
-    assert "\n+" + row.format("12.3") in shown and "\n-" + row.format("8.0") in shown
+    row = "| `ds.fit` default (bounded LM, separable) | {} ms, {} steps | 1.0x |"
+    was = f"{default['seconds'] * 1e3:.1f}"
+    assert "\n+" + row.format("12.3", default["steps"]) in shown
+    assert "\n-" + row.format(was, default["steps"]) in shown
     # The other rows' ratios are to the default fit: they follow it.
-    assert "+| plain bounded LM over all 7 | 14.0 ms, 6 steps | 1.1x | 7e-15 |" in shown
+    ratio = f"{plain['seconds'] / 0.0123:.1f}x"
+    new_plain = f"+| plain bounded LM over all 7 | {plain['seconds'] * 1e3:.1f} ms, "
+    assert new_plain + f"{plain['steps']} steps | {ratio} |" in shown
     assert readme.read_text() == tables.README.read_text(), "--check writes nothing"
 
     assert tables.main(["--readme", str(readme), "--results", str(out)]) == 0
@@ -71,7 +77,8 @@ def test_a_file_without_its_machine_says_so(results):
     _edit(out / "bench_fit.json", lambda d: d.pop("hardware"))
     text = tables.generate(tables.README.read_text(), out)
     block = next(m["body"] for m in tables.MARKERS.finditer(text) if m["name"] == "bench_fit")
-    assert "Measured on: machine not recorded; JAX 0.10.2; commit 2fa9935" in block
+    commit = json.loads((out / "bench_fit.json").read_text())["versions"]["git"]
+    assert f"Measured on: machine not recorded; JAX 0.10.2; commit {commit}" in block
 
 
 def test_markers_are_checked(results):
