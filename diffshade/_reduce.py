@@ -21,6 +21,8 @@ that phases compare, the report, the standard errors and the verdict use the pix
 
 from __future__ import annotations
 
+from typing import Any
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -38,6 +40,9 @@ RANK_RTOL = 1e-12
 # eigendecomposition stays small (M^3: 2 s at M = 4096 on 2 cores).
 MAX_SLOTS = 4096
 MIN_PIXELS_PER_SLOT = 4
+# Where the Cholesky factor is ill conditioned, the eigendecomposition (several times
+# slower) is used up to this many seen slots; beyond, the view keeps its pixels.
+MAX_EIGH = 1024
 
 
 class Reduced(eqx.Module):
@@ -98,11 +103,15 @@ def reduce_view(
                 pairs.ravel(), (products * s2[:, None]).ravel(), minlength=slots * slots
             ).reshape(slots, slots)
             factor = _factor(G)
+            if factor is None:
+                return None
         b = np.bincount(index.ravel(), (w * (s2 * target[:, ch])[:, None]).ravel(), slots)
         R, solve = factor
         rows.append(R)
         rhs.append(solve(b))
     k = max(len(r) for r in rows)
+    if k == 0:
+        return None  # no pixel carries weight: nothing to reduce
     P = np.zeros((c, k, slots))
     q = np.zeros((c, k))
     for ch, (R, v) in enumerate(zip(rows, rhs, strict=True)):
@@ -110,11 +119,12 @@ def reduce_view(
     return Reduced(P=jnp.asarray(P, dtype), q=jnp.asarray(q, dtype))
 
 
-def _factor(G: np.ndarray):
+def _factor(G: np.ndarray) -> tuple[np.ndarray, Any] | None:
     """``R`` ``(k, M)`` with ``R^T R = G`` and the map ``b -> q`` with ``q^T q =
     b^T G^+ b`` and ``R^T q = b`` for ``b`` in the range of ``G``: a Cholesky factor over
     the slots that some pixel sees where it is well conditioned, else an
-    eigendecomposition over the eigenvalues above ``RANK_RTOL``."""
+    eigendecomposition over the eigenvalues above ``RANK_RTOL`` (None where that would
+    be larger than ``MAX_EIGH``)."""
     seen = np.flatnonzero(np.diag(G) > 0)
     M = G.shape[0]
     Gs = 0.5 * (G[np.ix_(seen, seen)] + G[np.ix_(seen, seen)].T)
@@ -128,6 +138,8 @@ def _factor(G: np.ndarray):
     if ok:
         R[:, seen] = L.T
         return R, lambda b: np.linalg.solve(L, b[seen])
+    if len(seen) > MAX_EIGH:
+        return None
     lam, U = np.linalg.eigh(Gs)
     keep = lam > RANK_RTOL * max(float(lam[-1]) if lam.size else 0.0, np.finfo(float).tiny)
     root = np.sqrt(lam[keep])

@@ -19,6 +19,9 @@ def test_demo_renders_the_lecture_sphere_and_fits_it_back(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "glutSolidSphere(1.0, 20, 16)" in r.stdout and "rendered:" in r.stdout
     assert "from a perturbed start: successful" in r.stdout and "recovered" in r.stdout
+    # solved per vertex (the image is linear in the clamped vertex colors): few steps
+    steps = int(r.stdout.split("from a perturbed start: successful, ")[1].split(" steps")[0])
+    assert steps <= 15, r.stdout
     img = ds.read_image(tmp_path / "lecture_sphere.png")
     assert img.shape == (500, 500, 3)
     scene = ds.read_image_scene(tmp_path / "lecture_sphere.exr")

@@ -13,6 +13,7 @@ import diffshade._fit as fit_module
 from diffshade._fit import _prepare_view
 from diffshade._params import initial, resolve
 from diffshade._problem import _Problem, _residuals, _solve_residuals
+from diffshade._reduce import _factor
 
 FREE = (
     "material.diffuse",
@@ -96,6 +97,9 @@ def test_views_that_are_not_linear_in_vertex_colors_are_not_reduced():
     separate = lit(light_model=ds.LightModel(color_control="separate_specular_color"))
     assert _view(separate).reduced is None
     assert _view(lit(samples_per_pixel=4)).reduced is None
+    # nor does a view whose pixels all have weight 0 (an all-NaN target)
+    empty = ds.View(lit(), np.full((64, 64, 3), np.nan))
+    assert _prepare_view(0, empty, jnp.float64, False, False)[0].reduced is None
 
 
 def test_the_demo_fit_per_vertex_matches_the_pixel_solve(monkeypatch):
@@ -113,3 +117,20 @@ def test_the_demo_fit_per_vertex_matches_the_pixel_solve(monkeypatch):
     np.testing.assert_allclose(fast.values, pixels.values, rtol=1e-9)
     np.testing.assert_allclose(fast.errors, pixels.errors, rtol=1e-6)
     np.testing.assert_allclose(fast.values[-1], 25.0, rtol=1e-9)
+
+
+@pytest.mark.parametrize("rank", [5, 3])
+def test_factor_of_a_full_and_a_rank_deficient_normal_matrix(rank):
+    """R^T R = G and R^T q = b for b in the range of G, q^T q = b^T G^+ b: through the
+    Cholesky factor (rank 5) and the eigendecomposition (rank 3 of 5; one slot unseen)."""
+    rng = np.random.default_rng(rank)
+    B = np.zeros((8, 6))
+    B[:, :5] = rng.normal(size=(8, rank)) @ rng.normal(size=(rank, 5))  # slot 5 unseen
+    G = B.T @ B
+    b = B.T @ rng.normal(size=8)
+    R, solve = _factor(G)
+    q = solve(b)
+    assert R.shape == (rank, 6) and not R[:, 5].any()
+    np.testing.assert_allclose(R.T @ R, G, atol=1e-10)
+    np.testing.assert_allclose(R.T @ q, b, atol=1e-10)
+    np.testing.assert_allclose(q @ q, b @ np.linalg.pinv(G) @ b, rtol=1e-8)
