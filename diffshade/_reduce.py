@@ -14,9 +14,11 @@ where ``G = A^T S^2 A = U L U^T``, ``P = L^(1/2) U^T`` and ``q = L^(-1/2) U^T A^
 conditioned on the slots that pixels see, its Cholesky factor ``L L^T`` instead:
 ``P = L^T``, ``q = L^-1 A^T S^2 t``). The ``k <= M`` residuals
 ``P x - q`` have the same ``J^T J`` and ``J^T r`` as the ``n`` pixel residuals, so a
-least-squares solve on them takes the same steps, at a cost per step proportional to
-the vertices rather than the pixels. Only the solve uses them: the sum of squares
-that phases compare, the report, the standard errors and the verdict use the pixels.
+least-squares solve on them takes the same steps, with a dense ``k x s`` product per
+channel over the ``s`` vertex slots that pixels see instead of the pixels' interpolation
+(used where ``s^2`` is at most ``MAX_WORK_PER_PIXEL n``). Only the solve uses them: the
+sum of squares that phases compare, the report, the standard errors and the verdict use
+the pixels.
 """
 
 from __future__ import annotations
@@ -39,18 +41,19 @@ RANK_RTOL = 1e-12
 # The reduction pays when the slots are few next to the pixels, and its dense
 # eigendecomposition stays small (M^3: 2 s at M = 4096 on 2 cores).
 MAX_SLOTS = 4096
-MIN_PIXELS_PER_SLOT = 4
+MAX_WORK_PER_PIXEL = 8
 # Where the Cholesky factor is ill conditioned, the eigendecomposition (several times
 # slower) is used up to this many seen slots; beyond, the view keeps its pixels.
 MAX_EIGH = 1024
 
 
 class Reduced(eqx.Module):
-    """``P`` ``(c, k, M)`` and ``q`` ``(c, k)`` of one view (rows past a channel's rank
-    are zero)."""
+    """``P`` ``(c, k, s)`` and ``q`` ``(c, k)`` of one view over the ``s`` slots that its
+    pixels see (``seen``; rows past a channel's rank are zero)."""
 
     P: jax.Array
     q: jax.Array
+    seen: jax.Array
 
 
 def reducible(scene: Scene, frags: object) -> bool:
@@ -89,10 +92,22 @@ def reduce_view(
         return None
     index, w, slots = slot_weights(scene, frags)
     n, c = target.shape
-    if slots > MAX_SLOTS or n < MIN_PIXELS_PER_SLOT * slots:
+    if slots > MAX_SLOTS:
         return None
-    # G = A^T S^2 A from the 9 slot pairs of each pixel, b = A^T S^2 t.
-    pairs = (index[:, :, None] * slots + index[:, None, :]).reshape(n, 9)
+    used = (w != 0) & np.any(weight > 0, axis=1)[:, None]  # w < 0 just outside an edge
+    seen = np.unique(index[used])
+    s = len(seen)
+    # A dense (k x s) product per channel replaces the n pixels' interpolation: it pays
+    # while k s (at most s^2) stays below a few times n (speed_vs_accuracy at 128x128:
+    # s^2 / n = 2 solved in 3.8 ms against about 7 on the pixels; 32 took 24 ms).
+    if s == 0 or s * s > MAX_WORK_PER_PIXEL * n:
+        return None
+    local = np.full(slots, -1)
+    local[seen] = np.arange(s)
+    index = np.where(used, local[index], 0)  # unused entries carry weight 0
+    w = np.where(used, w, 0.0)
+    # G = A^T S^2 A from the 9 slot pairs of each pixel, b = A^T S^2 t (over the seen).
+    pairs = (index[:, :, None] * s + index[:, None, :]).reshape(n, 9)
     products = (w[:, :, None] * w[:, None, :]).reshape(n, 9)
     rows, rhs = [], []
     factor = None
@@ -100,23 +115,23 @@ def reduce_view(
         s2 = weight[:, ch]
         if factor is None or not np.array_equal(s2, weight[:, ch - 1]):
             G = np.bincount(
-                pairs.ravel(), (products * s2[:, None]).ravel(), minlength=slots * slots
-            ).reshape(slots, slots)
+                pairs.ravel(), (products * s2[:, None]).ravel(), minlength=s * s
+            ).reshape(s, s)
             factor = _factor(G)
             if factor is None:
                 return None
-        b = np.bincount(index.ravel(), (w * (s2 * target[:, ch])[:, None]).ravel(), slots)
+        b = np.bincount(index.ravel(), (w * (s2 * target[:, ch])[:, None]).ravel(), s)
         R, solve = factor
         rows.append(R)
         rhs.append(solve(b))
     k = max(len(r) for r in rows)
     if k == 0:
         return None  # no pixel carries weight: nothing to reduce
-    P = np.zeros((c, k, slots))
+    P = np.zeros((c, k, s))
     q = np.zeros((c, k))
     for ch, (R, v) in enumerate(zip(rows, rhs, strict=True)):
         P[ch, : len(R)], q[ch, : len(v)] = R, v
-    return Reduced(P=jnp.asarray(P, dtype), q=jnp.asarray(q, dtype))
+    return Reduced(P=jnp.asarray(P, dtype), q=jnp.asarray(q, dtype), seen=jnp.asarray(seen))
 
 
 def _factor(G: np.ndarray) -> tuple[np.ndarray, Any] | None:
@@ -150,5 +165,5 @@ def _factor(G: np.ndarray) -> tuple[np.ndarray, Any] | None:
 
 def reduced_residuals(reduced: Reduced, scene: Scene, frags: MeshFragments) -> jax.Array:
     """``P x - q`` over the channels, flat."""
-    x = vertex_slots(scene, frags)
-    return (jnp.einsum("ckm,mc->ck", reduced.P, x) - reduced.q).reshape(-1)
+    x = vertex_slots(scene, frags)[reduced.seen]
+    return (jnp.einsum("cks,sc->ck", reduced.P, x) - reduced.q).reshape(-1)

@@ -15,19 +15,14 @@ from diffshade._params import initial, resolve
 from diffshade._problem import _Problem, _residuals, _solve_residuals
 from diffshade._reduce import _factor
 
-FREE = (
-    "material.diffuse",
-    "material.specular",
-    "material.shininess",
-    "lights[1].linear_attenuation",
-)
+FREE = ("material.diffuse", "material.specular", "material.shininess")
 
 
-def lit(shade_model="smooth", **kw):
+def lit(shade_model="smooth", geometry=None, **kw):
     return ds.Scene(
         viewport=ds.Viewport(64, 64),
         shade_model=shade_model,
-        geometry=ds.GlutSphere(1.0, 12, 8),
+        geometry=geometry or ds.GlutSphere(1.0, 12, 8),
         lights=[
             ds.Light(position=(0.3, 0.4, 1.0, 0.0)),
             ds.Light(
@@ -53,6 +48,8 @@ CASES = {
         back_material=ds.Material(diffuse=(0.1, 0.7, 0.2), specular=(0.2, 0.2, 0.2)),
         light_model=ds.LightModel(two_side=True),
     ),
+    # pixel centres just outside their triangle: barycentric weights down to -7e-4
+    "lecture-128": ds.lecture_scene(viewport=ds.Viewport(128, 128)),
     "frustum": lit(projection=ds.Frustum(-0.5, 0.5, -0.5, 0.5, 1.0, 10.0), modelview=MOVED),
 }
 
@@ -60,8 +57,9 @@ CASES = {
 def _view(scene, seed=0, weighted=True):
     """The view of a noisy target with random per-channel weights (some zero)."""
     rng = np.random.default_rng(seed)
-    image = np.asarray(ds.render(scene)) + rng.normal(0, 0.01, (64, 64, 3))
-    weight = rng.uniform(0, 2, (64, 64, 3)) * (rng.uniform(size=(64, 64, 3)) > 0.1)
+    shape = (scene.viewport.height, scene.viewport.width, 3)
+    image = np.asarray(ds.render(scene)) + rng.normal(0, 0.01, shape)
+    weight = rng.uniform(0, 2, shape) * (rng.uniform(size=shape) > 0.1)
     view = ds.View(scene, image, weight if weighted else None)
     v, _ = _prepare_view(0, view, jnp.float64, exclude_saturated=False, srgb=False)
     return v
@@ -74,7 +72,8 @@ def test_reduced_residuals_have_the_pixels_normal_equations(name):
     scene = CASES[name]
     v = _view(scene)
     assert v.reduced is not None
-    params = resolve(scene, FREE)
+    free = FREE + (("lights[1].linear_attenuation",) if len(scene.lights) > 1 else ())
+    params = resolve(scene, free)
     problem = _Problem(views=(v,), params=params, linear=())
     theta0 = jnp.asarray(initial(scene, params))
     rng = np.random.default_rng(1)
@@ -97,7 +96,10 @@ def test_views_that_are_not_linear_in_vertex_colors_are_not_reduced():
     separate = lit(light_model=ds.LightModel(color_control="separate_specular_color"))
     assert _view(separate).reduced is None
     assert _view(lit(samples_per_pixel=4)).reduced is None
-    # nor does a view whose pixels all have weight 0 (an all-NaN target)
+    # nor a mesh whose visible vertices are many next to its pixels (where the dense
+    # per-vertex product would cost more than the pixels' interpolation)
+    assert _view(lit(geometry=ds.GlutSphere(1.0, 40, 32))).reduced is None
+    # nor a view whose pixels all have weight 0 (an all-NaN target)
     empty = ds.View(lit(), np.full((64, 64, 3), np.nan))
     assert _prepare_view(0, empty, jnp.float64, False, False)[0].reduced is None
 
