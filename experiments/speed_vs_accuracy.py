@@ -20,28 +20,23 @@ colors, diffshade's default) / plain (all 7 by the solver) at 128x128 on the ana
 sphere, plus scipy (lm and trf at tolerance 1e-12, lm at its default 1e-8); (b)
 resolutions 32-512 for LM, GN and BFGS (separable), LM plain and scipy lm; (c) the
 default fit (LM, separable, float64) on glut and icosphere meshes in flat, smooth and
-phong shading, each fitted to a render of its own geometry.
+phong shading, each fitted to a render of its own geometry (the default fit: per
+vertex for flat and smooth meshes where that pays).
 
-Answer (full run, 2-core AMD EPYC shared with other jobs, JAX 0.10.2; results and the
-numbers behind these in ``results/speed_vs_accuracy/findings.md``): without noise, every
-Gauss-Newton-type solver (LM, GN, Dogleg) and BFGS/LBFGS recovers the truth to rounding
-(1e-13 separable, 3e-16 plain) at 128x128 in 7-22 ms after compilation: the default fit
-(LM, separable, float64) in about 9 ms, plain LM in about 16 ms, scipy's least_squares
-with finite differences in 27-32 ms (about 3.6x the default); NonlinearCG needs 117 ms
-separable and does not converge in 256 steps plain (error 6e-3); Adam takes 133-177 ms to
-2e-8. float32 stops at an error of 2e-5 and is hardly faster (5-8 ms separable); GN plain
-and Adam in float32 never meet the tolerances and run to the step limit. Noise-free, the
-Pareto front is one point (separable BFGS at 32x32, float64, 1.1 ms, 1e-13; every
-separable solver at 32x32 is within the timing noise of it): resolution buys nothing
-without noise. With noise 0.01 the error is statistical and falls as 1/side (slope
--0.99, from 1.1e-2 at 32x32 to 7.3e-4 at 512x512); the front is the fastest separable
-solver at each size, mostly GN: 1.2 ms (32x32, 1.1e-2), 2.8 ms (64, 5.3e-3), 5.5 ms (128
-in float32, 3.1e-3), 29 ms (256, 1.7e-3), 91 ms (512, 7.3e-4). Meshes in flat, smooth or
-phong shading solve in the same 6-9 ms as the analytic sphere, and a whole ds.fit call
-takes about 30 ms on either (geometry stage, Jacobian and SVD outside the solve;
-``ds.fragments`` keeps a rasterized mesh per camera, so only the first call rasterizes).
-Compilation costs 1-3.5 s per new structure. float32 fits run with ``jax_enable_x64``
-off (``jax.enable_x64(False)`` around the call), as a float32 user would run them.
+Answer (the figures of the last full run, its machine and load are in
+``results/speed_vs_accuracy/findings.md``, written by this script; the README's Results
+section quotes them): without noise, every Gauss-Newton-type solver (LM, GN, Dogleg)
+and BFGS/LBFGS recovers the truth to rounding at 128x128 within tens of milliseconds
+after compilation; scipy's least_squares with finite differences is a few times slower
+than the default, NonlinearCG does not converge plain, and Adam is an order of magnitude
+slower. float32
+stops at an error of about 2e-5 and is hardly faster. Noise-free, resolution buys
+nothing; with noise 0.01 the error is statistical and falls as 1/side, and the Pareto
+front is the fastest separable solver at each size. Meshes lit per vertex (flat,
+smooth) are solved per vertex where their visible vertices are few next to their
+pixels (``diffshade._reduce``), phong-shaded meshes on their pixels. Compilation costs
+seconds per new structure. float32 fits run with ``jax_enable_x64`` off
+(``jax.enable_x64(False)`` around the call), as a float32 user would run them.
 
 Run:  ``python experiments/speed_vs_accuracy.py [--out DIR] [--seed N] [--size 128]
 [--sizes 32,64,128,256,512] [--solvers lm,gn,...,scipy] [--noise 0.01] [--repeat 5]
