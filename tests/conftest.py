@@ -37,6 +37,21 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+@pytest.fixture(autouse=True)
+def _fresh_traces_under_mutmut():
+    """Under mutmut's stats and forced-fail runs (one process for all tests), each test
+    traces the code afresh: JAX's in-memory caches of traced functions and the mesh
+    fragments' cache would otherwise let a test skip the (trampolined) functions that an
+    earlier test traced, so mutmut would not learn that it calls them. Mutants themselves
+    run in fresh processes (pyproject.toml, [tool.mutmut])."""
+    if os.environ.get("MUTANT_UNDER_TEST") in ("stats", "fail"):
+        from diffshade import _render
+
+        jax.clear_caches()
+        _render._MESH_CACHE.clear()
+    yield
+
+
 @pytest.fixture(scope="session")
 def quick_experiments(tmp_path_factory):
     """The fitting experiments' ``--quick`` runs, started together at first use (two cores
