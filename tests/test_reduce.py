@@ -14,27 +14,14 @@ from diffshade._fit import _prepare_view
 from diffshade._params import initial, resolve
 from diffshade._problem import _Problem, _residuals, _solve_residuals
 from diffshade._reduce import _factor
+from tests.test_mesh import lit_scene
 
 FREE = ("material.diffuse", "material.specular", "material.shininess")
 
 
 def lit(shade_model="smooth", geometry=None, **kw):
-    return ds.Scene(
-        viewport=ds.Viewport(64, 64),
-        shade_model=shade_model,
-        geometry=geometry or ds.GlutSphere(1.0, 12, 8),
-        lights=[
-            ds.Light(position=(0.3, 0.4, 1.0, 0.0)),
-            ds.Light(
-                position=(1.5, 1.0, 2.0, 1.0),
-                diffuse=(0.5, 0.3, 0.2),
-                specular=(1, 1, 1),
-                linear_attenuation=0.2,
-            ),
-        ],
-        material=ds.Material(diffuse=(0.6, 0.4, 0.3), specular=(0.8, 0.8, 0.8), shininess=10.0),
-        **kw,
-    )
+    """test_mesh's two-light glut sphere (48x48)."""
+    return lit_scene(shade_model, geometry, **kw)
 
 
 MOVED = np.eye(4)
@@ -100,7 +87,7 @@ def test_views_that_are_not_linear_in_vertex_colors_are_not_reduced():
     # per-vertex product would cost more than the pixels' interpolation)
     assert _view(lit(geometry=ds.GlutSphere(1.0, 40, 32))).reduced is None
     # nor a view whose pixels all have weight 0 (an all-NaN target)
-    empty = ds.View(lit(), np.full((64, 64, 3), np.nan))
+    empty = ds.View(lit(), np.full((48, 48, 3), np.nan))
     assert _prepare_view(0, empty, jnp.float64, False, False)[0].reduced is None
 
 
