@@ -21,6 +21,7 @@ KEEP = (
     "tests/test_gradients.py::test_lighting_gradients_random_points[directional-blinn]",
     "tests/test_fit.py::test_recovers_the_lecture_material[auto-lm]",
     "tests/test_kink_values.py::test_n_dot_l_n_dot_h_and_the_clamp",
+    "tests/test_reduce.py::test_reduced_residuals_have_the_pixels_normal_equations[flat]",
 )
 
 
@@ -54,7 +55,8 @@ def main(argv: list[str] | None = None) -> int:
     slow = sorted(slow)
     header = (
         "# tests marked slow: each took --seconds or more in a run that tests/mark_slow.py\n"
-        "# read (2 s in a full run, 3 s in a run of the fast suite); listed tests stay listed\n"
+        "# read (2 s in a full run, 2 to 3 s in runs of the fast suite); listed tests stay\n"
+        "# listed\n"
     )
     LIST.write_text(header + "".join(f"{t}\n" for t in slow))
     print(f"{len(slow)} slow tests written to {LIST}")
