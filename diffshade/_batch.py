@@ -43,6 +43,7 @@ from ._fit import (
     _CompileClock,
     _prepare,
     check_count,
+    check_flags,
     check_options,
     closed_form_colors,
     default_solver,
@@ -314,9 +315,7 @@ def fit_batch(
     check_options(noise, max_steps, tolerance)
     check_count("starts", starts)
     check_count("round_steps", round_steps)
-    for name, value in (("exclude_edges", exclude_edges), ("luminance", luminance)):
-        if not isinstance(value, bool):
-            raise ValueError(f"{name}: expected True or False, got {value!r}")
+    check_flags(exclude_edges=exclude_edges, luminance=luminance)
     dtype = jnp.result_type(float) if dtype is None else dtype
     first = views[0].scene
     params = resolve(first, free)

@@ -100,6 +100,13 @@ def _as_views(views: Any) -> list[View]:
     return out
 
 
+def check_flags(**flags: Any) -> None:
+    """Options that are True or False; a ValueError names the bad one."""
+    for name, value in flags.items():
+        if not isinstance(value, bool):
+            raise ValueError(f"{name}: expected True or False, got {value!r}")
+
+
 def check_options(noise: Any, max_steps: Any, tolerance: Any) -> None:
     """The options shared by ``fit`` and ``fit_batch``; a ValueError names the bad one."""
     if noise is not None and not (
@@ -348,9 +355,7 @@ def fit(
     check_options(noise, max_steps, tolerance)
     if separable not in ("auto", True, False):
         raise ValueError(f"separable: expected 'auto', True or False, got {separable!r}")
-    for name, value in (("exclude_edges", exclude_edges), ("luminance", luminance)):
-        if not isinstance(value, bool):
-            raise ValueError(f"{name}: expected True or False, got {value!r}")
+    check_flags(exclude_edges=exclude_edges, luminance=luminance)
     if (
         isinstance(coarse_to_fine, bool)
         or not isinstance(coarse_to_fine, int)

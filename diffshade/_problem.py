@@ -62,26 +62,22 @@ def _uncovered(view: _View, scene: Scene) -> jax.Array | float:
     return (1 - view.frags.coverage.astype(scene.dtype))[:, None] * background(scene)
 
 
-def _residuals(theta: jax.Array, problem: _Problem) -> jax.Array:
-    out = []
-    for v in problem.views:
-        color, _ = _model(v, inject(v.scene, problem.params, theta))
-        out.append((v.sqrt_w * (color - v.target)).reshape(-1))
-    return jnp.concatenate(out)
+def _pixel_residuals(v: _View, scene: Scene) -> jax.Array:
+    color, _ = _model(v, scene)
+    return (v.sqrt_w * (color - v.target)).reshape(-1)
 
 
-def _solve_residuals(theta: jax.Array, problem: _Problem) -> jax.Array:
-    """What the plain solve minimizes: the pixel residuals, or for a view with a
-    per-vertex form its ``k`` reduced residuals (the same sum of squares but for a
-    constant, the same ``J^T J`` and ``J^T r``)."""
+def _residuals(theta: jax.Array, problem: _Problem, *, reduced: bool = False) -> jax.Array:
+    """The weighted pixel residuals of every view. With ``reduced`` (what the plain solve
+    minimizes), a view with a per-vertex form gives its ``k`` reduced residuals instead
+    (the same sum of squares but for a constant, the same ``J^T J`` and ``J^T r``)."""
     out = []
     for v in problem.views:
         scene = inject(v.scene, problem.params, theta)
-        if v.reduced is not None:
+        if reduced and v.reduced is not None:
             out.append(reduced_residuals(v.reduced, scene, v.frags))
         else:
-            color, _ = _model(v, scene)
-            out.append((v.sqrt_w * (color - v.target)).reshape(-1))
+            out.append(_pixel_residuals(v, scene))
     return jnp.concatenate(out)
 
 
@@ -104,7 +100,7 @@ def _lower(params: Sequence[Param], log: bool, dtype: Any) -> jax.Array:
 
 
 def _plain_residuals(u: jax.Array, problem: _Problem) -> jax.Array:
-    return _solve_residuals(_natural(problem.params, u, problem.log), problem)
+    return _residuals(_natural(problem.params, u, problem.log), problem, reduced=True)
 
 
 def jacobian(theta: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:

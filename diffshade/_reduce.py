@@ -149,8 +149,8 @@ def _factor(G: np.ndarray) -> tuple[np.ndarray, Any] | None:
         ok = d.size > 0 and d.min() > np.sqrt(RANK_RTOL) * d.max()
     except np.linalg.LinAlgError:
         ok = False
-    R = np.zeros((len(seen), M))
     if ok:
+        R = np.zeros((len(seen), M))
         R[:, seen] = L.T
         return R, lambda b: np.linalg.solve(L, b[seen])
     if len(seen) > MAX_EIGH:

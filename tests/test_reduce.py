@@ -12,7 +12,7 @@ import diffshade as ds
 import diffshade._fit as fit_module
 from diffshade._fit import _prepare_view
 from diffshade._params import initial, resolve
-from diffshade._problem import _Problem, _residuals, _solve_residuals
+from diffshade._problem import _Problem, _residuals
 from diffshade._reduce import _factor
 from tests.test_mesh import lit_scene
 
@@ -67,7 +67,8 @@ def test_reduced_residuals_have_the_pixels_normal_equations(name):
     consts = []
     for theta in (theta0, theta0 * jnp.asarray(rng.uniform(0.6, 1.5, theta0.shape))):
         J, r = jax.jacfwd(lambda t: (_residuals(t, problem),) * 2, has_aux=True)(theta)
-        Jr, rr = jax.jacfwd(lambda t: (_solve_residuals(t, problem),) * 2, has_aux=True)(theta)
+        per_vertex = lambda t: (_residuals(t, problem, reduced=True),) * 2  # noqa: E731
+        Jr, rr = jax.jacfwd(per_vertex, has_aux=True)(theta)
         assert rr.size < r.size / 10
         scale = float(np.max(np.abs(J.T @ J)))
         np.testing.assert_allclose(Jr.T @ Jr, J.T @ J, atol=1e-10 * scale)
