@@ -123,7 +123,9 @@ def mutated(draw) -> str:
         if how == "delete":
             del parent[path[-1]]
         elif how == "replace":
-            parent[path[-1]] = draw(BAD_VALUES)
+            # A copy: st.just returns one shared object, which a later mutation of this
+            # example would otherwise change for every example after it.
+            parent[path[-1]] = copy.deepcopy(draw(BAD_VALUES))
         elif isinstance(parent, dict):
             parent[draw(st.text(min_size=1, max_size=6))] = 1
     text = json.dumps(d)
