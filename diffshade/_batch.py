@@ -95,6 +95,11 @@ class BatchResult:
 # one process: 1.32 s per 1000 fits with 6, 1.35 with 7, 1.46 with 8, 1.60 with 5.
 ROUND_STEPS = 6
 
+# Up to this many rows per device, a later round runs at the first round's padded size
+# (its program again) rather than compacted to a smaller one: compiling a second
+# program costs seconds, solving the padding rows of a small batch milliseconds.
+SMALL_BATCH = 64
+
 
 def _put_values(scene: Scene, names: Sequence[Param], values: Sequence[jax.Array]) -> Scene:
     for p, v in zip(names, values, strict=True):
@@ -126,6 +131,7 @@ def _one(
     batch: _Batch,
     arrays: tuple,
     u0: jax.Array,
+    budget: jax.Array | None,
     solver: Any,
     max_steps: int,
     separable: bool,
@@ -134,18 +140,22 @@ def _one(
     """One item's solve (vmapped by the caller): a phase of ``_engine.drive``."""
     problem = _item_problem(batch, arrays)
     if separable and not plain:
-        theta, result, steps, valid = separable_solve(problem, u0, solver, max_steps)
+        theta, result, steps, valid = separable_solve(problem, u0, solver, max_steps, budget)
     else:
-        theta, result, steps = plain_solve(problem, u0, solver, max_steps)
+        theta, result, steps = plain_solve(problem, u0, solver, max_steps, budget)
         valid = jnp.array(True)
     finite = jnp.all(jnp.isfinite(theta))
     theta = jnp.where(finite, theta, _natural(problem.params, u0, problem.log))
     return theta, status_code(result), steps, valid & finite
 
 
-def _solve_items_impl(batch, arrays, u0, solver_arrays, solver_static, max_steps, separable, plain):
+def _solve_items_impl(
+    batch, arrays, u0, budget, solver_arrays, solver_static, max_steps, separable, plain
+):
     solver = eqx.combine(solver_arrays, solver_static)
-    return jax.vmap(lambda a, u: _one(batch, a, u, solver, max_steps, separable, plain))(arrays, u0)
+    return jax.vmap(lambda a, u: _one(batch, a, u, budget, solver, max_steps, separable, plain))(
+        arrays, u0
+    )
 
 
 # jax.jit rather than eqx.filter_jit: its calls return at once, so the shards of a batch
@@ -156,9 +166,17 @@ _solve_jit = jax.jit(
 )
 
 
-def _solve_items(batch, arrays, u0, *, solver, max_steps, separable, plain):
+def _solve_items(batch, arrays, u0, *, solver, max_steps, budget, separable, plain):
+    """``budget`` steps of at most ``max_steps``: the default solver takes the budget as a
+    traced number (one program for every round), others as their ``max_steps``."""
     solver_arrays, solver_static = eqx.partition(solver, eqx.is_array)
-    return _solve_jit(batch, arrays, u0, solver_arrays, solver_static, max_steps, separable, plain)
+    if isinstance(solver, BoundedLevenbergMarquardt):
+        steps, budget = max_steps, jnp.asarray(budget, jnp.int32)
+    else:
+        steps, budget = budget, None
+    return _solve_jit(
+        batch, arrays, u0, budget, solver_arrays, solver_static, steps, separable, plain
+    )
 
 
 def _scan_items_impl(batch, arrays, u, theta):
@@ -527,8 +545,8 @@ class _Sharded:
         self.__dict__.update(kw)
         self.rounds = 0
 
-    def _sharded(self, fn: Any, rows: np.ndarray, *per_row: np.ndarray) -> Any:
-        size = _bucket(len(rows), len(self.devices))
+    def _sharded(self, fn: Any, rows: np.ndarray, *per_row: np.ndarray, size=None) -> Any:
+        size = _bucket(len(rows), len(self.devices)) if size is None else size
         pad = np.concatenate([np.arange(len(rows)), np.zeros(size - len(rows), np.int64)])
         padded_rows = rows[pad]
         host = tuple(np.asarray(a)[pad] for a in per_row)
@@ -556,12 +574,17 @@ class _Sharded:
                     args,
                     jnp.asarray(host[0], self.dtype),
                     solver=self.solver,
-                    max_steps=budget,
+                    max_steps=self.max_steps,
+                    budget=budget,
                     separable=self.use_separable,
                     plain=plain,
                 )
 
-            th, cd, st, ok = self._sharded(solve, rows[active], u[active])
+            # The rows still going, compacted; in a small batch, padded back to the
+            # first round's size instead, so that the round reuses its program.
+            size = _bucket(len(rows), len(self.devices))
+            size = size if size <= SMALL_BATCH * len(self.devices) else None
+            th, cd, st, ok = self._sharded(solve, rows[active], u[active], size=size)
             theta[active], code[active], valid[active] = th, cd, ok
             steps[active] += st
             going = cd == MAX_STEPS

@@ -226,13 +226,19 @@ def _run_solver(
     max_steps: int,
     lower: jax.Array,
     stored: bool = False,
+    budget: jax.Array | None = None,
 ):
     """Solve ``fn`` from ``y0``: bounds (``lower``) go to :class:`BoundedLevenbergMarquardt`
-    (others solve bounded parameters as logarithms and get ``-inf`` here)."""
+    (others solve bounded parameters as logarithms and get ``-inf`` here), and so does
+    ``budget`` (a traced step limit below ``max_steps``; others take ``max_steps`` only)."""
     if isinstance(solver, BoundedLevenbergMarquardt):
+        # Its first step evaluates the start (see its ``init``): not counted.
+        options = {"lower": lower, **({} if budget is None else {"budget": budget})}
         sol = optx.least_squares(
-            fn, solver, y0, problem, {"lower": lower}, max_steps=max_steps, throw=False
+            fn, solver, y0, problem, options, max_steps=max_steps + 1, throw=False
         )
+        value = jnp.where(jnp.all(jnp.isfinite(sol.value)), sol.value, y0)
+        return value, sol.result, jnp.maximum(sol.stats["num_steps"] - 1, 0)
     elif isinstance(solver, optx.AbstractLeastSquaresSolver):
         fn = _with_stored_jacobian(fn) if stored else fn
         sol = optx.least_squares(fn, solver, y0, problem, max_steps=max_steps, throw=False)
@@ -248,7 +254,9 @@ def _run_solver(
     return value, sol.result, sol.stats["num_steps"]
 
 
-def separable_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
+def separable_solve(
+    problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, budget: Any = None
+):
     """The separable solve: the nonlinear parameters by ``solver``, the colors in closed
     form. Also says whether the closed form holds at the result (colors >= 0 and the
     clamp inactive on the pixels used: it assumes the unclamped, linear image)."""
@@ -258,7 +266,14 @@ def separable_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: in
     if nonlinear:
         lower = _lower([problem.params[k] for k in nonlinear], problem.log, u0.dtype)
         un, result, steps = _run_solver(
-            lambda y, p: _separable(y, p)[0], solver, un0, problem, max_steps, lower, stored=True
+            lambda y, p: _separable(y, p)[0],
+            solver,
+            un0,
+            problem,
+            max_steps,
+            lower,
+            stored=True,
+            budget=budget,
         )
     else:
         un, result, steps = un0, optx.RESULTS.successful, jnp.array(0)
@@ -271,10 +286,12 @@ def separable_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: in
     return theta, result, steps, valid
 
 
-def plain_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
+def plain_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, budget: Any = None):
     """The plain solve over all parameters; natural values at the result."""
     lower = _lower(problem.params, problem.log, u0.dtype)
-    u, result, steps = _run_solver(_plain_residuals, solver, u0, problem, max_steps, lower)
+    u, result, steps = _run_solver(
+        _plain_residuals, solver, u0, problem, max_steps, lower, budget=budget
+    )
     return _natural(problem.params, u, problem.log), result, steps
 
 

@@ -175,11 +175,13 @@ def footprints(scene: Scene) -> Footprints:
     k = math.isqrt(n)
     big = eqx.tree_at(lambda s: s.viewport, scene, Viewport(k * vp.width, k * vp.height))
     frags = sphere_fragments(big) if isinstance(scene.geometry, Sphere) else mesh_fragments(big)
-    y, x, i, j = np.meshgrid(
-        np.arange(vp.height), np.arange(vp.width), np.arange(k), np.arange(k), indexing="ij"
+    # The sample order from iotas, not a NumPy array: under jit an array of every
+    # sample's index would be a constant of the program, which XLA compiles slowly.
+    y, x, i, j = (
+        jax.lax.broadcasted_iota(jnp.int32, (vp.height, vp.width, k, k), d) for d in range(4)
     )
     order = ((y * k + i) * (k * vp.width) + x * k + j).reshape(-1)
-    samples = frags.take(jnp.asarray(order, jnp.int32))
+    samples = frags.take(order)
     return Footprints(
         samples=samples,
         covered=jnp.any(samples.covered.reshape(-1, n), axis=1),

@@ -2,7 +2,9 @@
 
 :class:`BoundedLevenbergMarquardt` is an optimistix least-squares solver (pass it to
 ``optx.least_squares``; bounds go in ``options={"lower": ...}``, a pytree like ``y``
-with ``-inf`` where a parameter is unbounded). Each step:
+with ``-inf`` where a parameter is unbounded; ``options={"budget": n}``, a traced
+integer, stops it after ``n`` steps with ``max_steps_reached``, as ``max_steps`` would
+but without a program per value). Each step:
 
 1. forms the Jacobian ``J`` of the residuals once (forward mode, one column per
    unknown), then only what the step needs from it: ``H = J^T J`` and ``g = J^T r``
@@ -23,10 +25,16 @@ steps, with a nonzero derivative there: a logarithm would put the bound at minus
 infinity. It stops when the last accepted step changed ``y`` and every residual by
 less than ``atol + rtol * |.|`` (optimistix's Cauchy test), or when the next step
 would be that small.
+
+``init`` does not linearize: optimistix's first step evaluates the start (a step of
+zero, always taken), so the compiled solve holds the residuals and their Jacobian once,
+inside its loop, not a second time before it. optimistix's ``num_steps`` counts that
+evaluation (diffshade's fits report one fewer: the steps that moved ``y`` or tried to).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -45,6 +53,8 @@ class _State(eqx.Module):
     lam: jax.Array
     nu: jax.Array
     step: jax.Array  # the next step's proposal (flat, projected)
+    first: jax.Array  # no linearization yet: the next step evaluates the start
+    count: jax.Array  # steps taken after the start's evaluation
     terminate: jax.Array
     result: optx.RESULTS
     aux: Any
@@ -98,24 +108,28 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         return self.norm(s / (self.atol + self.rtol * jnp.abs(y))) < 1
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
-        del f_struct, aux_struct, tags
+        # No linearization here: the first step evaluates the start (a zero step that is
+        # always taken), so the compiled solve holds one copy of the residuals and their
+        # Jacobian, inside the loop, instead of a second one before it.
+        del args, tags
         y_flat, unravel = ravel_pytree(y)
         lower = _lower(options, y, y_flat)
         y_flat = jnp.maximum(y_flat, lower)
-        r, H, g, aux, finite = _linearize(fn, y_flat, unravel, args)
-        lam = jnp.asarray(self.initial_damping, y_flat.dtype)
-        step = self._propose(y_flat, H, g, lam, lower)
+        p = y_flat.shape[0]
+        n = sum(math.prod(x.shape) for x in jax.tree.leaves(f_struct))
         return _State(
             y=y_flat,
-            r=r,
-            H=H,
-            g=g,
-            lam=lam,
+            r=jnp.zeros(n, y_flat.dtype),
+            H=jnp.zeros((p, p), y_flat.dtype),
+            g=jnp.zeros(p, y_flat.dtype),
+            lam=jnp.asarray(self.initial_damping, y_flat.dtype),
             nu=jnp.asarray(2.0, y_flat.dtype),
-            step=step,
-            terminate=self._small(y_flat, step) | ~finite,
-            result=optx.RESULTS.where(finite, optx.RESULTS.successful, optx.RESULTS.nonfinite),
-            aux=aux,
+            step=jnp.zeros_like(y_flat),
+            first=jnp.array(True),
+            count=jnp.array(0),
+            terminate=jnp.array(False),
+            result=optx.RESULTS.successful,
+            aux=jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), aux_struct),
         )
 
     def step(self, fn, y, args, options, state, tags):
@@ -129,13 +143,15 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         cost_t = 0.5 * jnp.sum(r_t**2)
         predicted = -(state.g @ s + 0.5 * s @ (state.H @ s))
         rho = (cost - cost_t) / jnp.where(predicted > 0, predicted, 1.0)
-        accept = finite & (predicted > 0) & (cost_t <= cost) & (rho > 1e-4)
-        # Nielsen's damping update.
+        first = state.first
+        accept = first | (finite & (predicted > 0) & (cost_t <= cost) & (rho > 1e-4))
+        # Nielsen's damping update (none after evaluating the start).
         lam = jnp.where(
             accept,
             state.lam * jnp.maximum(1 / 3, 1 - (2 * rho - 1) ** 3),
             state.lam * state.nu,
         )
+        lam = jnp.where(first, state.lam, lam)
         nu = jnp.where(accept, 2.0, 2 * state.nu).astype(state.nu.dtype)
         keep = lambda new, old: jnp.where(accept, new, old)
         y_n, r_n, H_n, g_n = (
@@ -154,6 +170,12 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         terminate = (accept & (cauchy | self._small(y_n, nxt))) | (
             ~accept & self._small(y_n, nxt) & (lam > 1e8)
         )
+        # After the start's evaluation: stop where it is not finite, or where the first
+        # proposal is already negligible.
+        terminate = jnp.where(first, ~finite | self._small(y_n, nxt), terminate)
+        count = state.count + jnp.where(first, 0, 1)
+        budget = (options or {}).get("budget")
+        spent = jnp.array(False) if budget is None else ~terminate & (count >= budget)
         new = _State(
             y=y_n,
             r=r_n,
@@ -162,8 +184,16 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             lam=lam.astype(state.lam.dtype),
             nu=nu,
             step=nxt,
-            terminate=terminate,
-            result=optx.RESULTS.successful,
+            first=jnp.array(False),
+            count=count,
+            terminate=terminate | spent,
+            result=optx.RESULTS.where(
+                first & ~finite,
+                optx.RESULTS.nonfinite,
+                optx.RESULTS.where(
+                    spent, optx.RESULTS.nonlinear_max_steps_reached, optx.RESULTS.successful
+                ),
+            ),
             aux=aux,
         )
         return unravel(y_n), new, aux

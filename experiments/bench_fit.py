@@ -308,43 +308,148 @@ def bench_adam(ds, target, size, cap=5000, lr=1e-2):
     }
 
 
-def bench_cache(ds, target, size):
-    """Two `diffshade fit` processes on one problem, with a fresh persistent cache."""
+MINIMAL_LM = """
+import sys, time, json, numpy as np, jax, jax.numpy as jnp
+jax.config.update("jax_enable_x64", True)
+import equinox as eqx
+import diffshade as ds
+from diffshade._render import shade_samples
+ds.set_cpu_flags()
+size, what = int(sys.argv[1]), sys.argv[2]
+truth, factors = np.array(json.loads(sys.argv[3])), np.array(json.loads(sys.argv[4]))
+def scene(v):
+    m = ds.Material(diffuse=v[:3], specular=v[3:6], shininess=float(v[6]))
+    return ds.lecture_scene(geometry=ds.Sphere(), viewport=ds.Viewport(size, size), material=m)
+target = np.asarray(ds.render(scene(truth)))
+start = scene(truth * factors)
+free = "material.diffuse,material.specular,material.shininess"
+if what == "fit":
+    jax.block_until_ready(jnp.zeros(1))
+    t0 = time.perf_counter()
+    r = ds.fit((start, target), free)
+    wall = time.perf_counter() - t0
+    print(json.dumps({"wall_seconds": wall, "compile_seconds": r.compile_seconds,
+                      "steps": r.steps, "error": float(np.max(np.abs(r.values / truth - 1)))}))
+    raise SystemExit
+frags = ds.fragments(start).compact()
+y = jnp.asarray(target.reshape(-1, 3)[np.asarray(frags.pixels)])
+w = (y < 1 - 1e-7).astype(y.dtype)
+t0 = time.perf_counter()
+# ---- the minimal LM: normal equations, one while_loop (about 20 lines)
+m = start.material
+def res(p):
+    s = eqx.tree_at(lambda t: (t.material.diffuse, t.material.specular, t.material.shininess),
+        start, (m.diffuse.at[:3].set(p[:3]), m.specular.at[:3].set(p[3:6]), p[6]))
+    return (w * (shade_samples(s, frags)[0] - y)).reshape(-1)
+def lin(p):
+    J = jax.jacfwd(res)(p); r = res(p)
+    return r @ r, J.T @ J, J.T @ r
+@jax.jit
+def lm(p0):
+    def body(c):
+        p, lam, k, _ = c
+        f, H, g = lin(p)
+        dp = jnp.linalg.solve(H + lam * jnp.diag(jnp.diag(H)), -g)
+        ok = res(p + dp) @ res(p + dp) < f
+        small = jnp.max(jnp.abs(dp) / (1e-12 + 1e-10 * jnp.abs(p))) < 1
+        return (jnp.where(ok, p + dp, p), jnp.where(ok, lam / 3, lam * 2), k + 1, small)
+    cond = lambda c: (c[2] < 100) & ~c[3]
+    return jax.lax.while_loop(cond, body, (p0, 1e-3, 0, False))
+p0 = jnp.asarray(truth * factors)
+compiled = lm.lower(p0).compile()
+compile_s = time.perf_counter() - t0
+p, _, k, _ = jax.block_until_ready(compiled(p0))
+times = []
+for _ in range(15):
+    t = time.perf_counter()
+    jax.block_until_ready(compiled(p0))
+    times.append(time.perf_counter() - t)
+print(json.dumps({"compile_seconds": compile_s, "seconds": float(np.median(times)), "steps": int(k),
+                  "error": float(np.max(np.abs(np.asarray(p) / truth - 1)))}))
+"""
+
+
+def bench_first(size: int, runs: int = 3) -> dict:
+    """The first fit in a fresh process (no compilation cache), against a minimal jitted
+    Levenberg-Marquardt on the same residuals (``MINIMAL_LM``: the lighting of
+    ``shade_samples`` on precomputed fragments, ``jacfwd``, normal equations, one
+    ``lax.while_loop``): its trace and compile time; medians of ``runs`` processes each.
+    The minimal LM closes over its fragments and target: they are constants of its
+    program, and XLA folds the lighting's geometry (one residual evaluation measured
+    0.07 ms so against 0.2 ms with them as arguments, as ``ds.fit`` passes them)."""
+    env = dict(os.environ, JAX_ENABLE_COMPILATION_CACHE="false")
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    args = [str(size), json.dumps(TRUTH.tolist()), json.dumps(FACTORS.tolist())]
+    out: dict = {"lm": [], "fit": []}
+    for _ in range(runs):
+        for what in ("lm", "fit"):
+            r = subprocess.run(
+                [sys.executable, "-c", MINIMAL_LM, args[0], what, *args[1:]],
+                capture_output=True,
+                text=True,
+                env=env,
+                check=True,
+            )
+            out[what].append(json.loads(r.stdout.strip().splitlines()[-1]))
+    med = lambda rows, key: float(np.median([x[key] for x in rows]))
+    return {
+        "minimal LM": {
+            "compile_seconds": med(out["lm"], "compile_seconds"),
+            "seconds": med(out["lm"], "seconds"),
+            "steps": out["lm"][0]["steps"],
+            "error": max(x["error"] for x in out["lm"]),
+        },
+        "first ds.fit": {
+            "wall_seconds": med(out["fit"], "wall_seconds"),
+            "compile_seconds": med(out["fit"], "compile_seconds"),
+        },
+        "runs": runs,
+    }
+
+
+JAX_ALONE = "import jax, equinox, optimistix; jax.numpy.zeros(1).block_until_ready()"
+
+
+def bench_cache(ds, target, size, runs: int = 5) -> dict:
+    """``diffshade fit`` processes on one problem with a fresh persistent cache: the
+    first (which fills it), then ``runs`` more, against ``runs`` processes that only
+    import JAX, equinox and optimistix and compute once (``JAX_ALONE``), alternating."""
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         truth = scene(ds, TRUTH, size)
         ds.write_image(tmp / "t.exr", target, scene=truth)
         ds.save_scene(scene(ds, TRUTH * FACTORS, size), tmp / "start.json")
         env = dict(os.environ, DIFFSHADE_CACHE=str(tmp / "cache"))
-        runs = []
-        for _ in range(2):
+        command = [sys.executable, "-m", "diffshade", "fit", "--free", FREE]
+        fits, alone = [], []
+        for k in range(runs + 1):
             t = time.perf_counter()
             r = subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "diffshade",
-                    "fit",
-                    "--free",
-                    FREE,
-                    "start.json",
-                    "t.exr",
-                    "--json",
-                ],
+                [*command, "start.json", "t.exr", "--json"],
                 cwd=tmp,
                 env=env,
                 capture_output=True,
                 text=True,
                 check=True,
             )
-            out = json.loads(r.stdout)
-            runs.append(
+            fits.append(
                 {
                     "process_seconds": time.perf_counter() - t,
-                    "compile_seconds": out["compile_seconds"],
+                    "compile_seconds": json.loads(r.stdout)["compile_seconds"],
                 }
             )
-        return runs
+            if k:
+                t = time.perf_counter()
+                subprocess.run([sys.executable, "-c", JAX_ALONE], env=env, check=True)
+                alone.append(time.perf_counter() - t)
+        later = [f["process_seconds"] for f in fits[1:]]
+        return {
+            "first": fits[0],
+            "later": fits[1:],
+            "later_median_seconds": float(np.median(later)),
+            "jax_alone_median_seconds": float(np.median(alone)),
+            "runs": runs,
+        }
 
 
 def main() -> None:
@@ -366,6 +471,7 @@ def main() -> None:
     results.update(bench_scipy(target, args.size, args.repeat))
     results.update(bench_adam(ds, target, args.size))
     cache = bench_cache(ds, target, args.size)
+    first = bench_first(args.size)
     bounds = bench_bounds(ds, args.size, args.repeat)
     demo = bench_demo(ds, max(3, args.repeat // 3))
     default = results["diffshade default fit"]
@@ -384,9 +490,22 @@ def main() -> None:
             f"{r['error']:.1e}  steps {r['steps']}{extra}{note}"
         )
     print(
-        "  persistent compilation cache, two `diffshade fit` processes: compile "
-        f"{cache[0]['compile_seconds']:.2f} s then {cache[1]['compile_seconds']:.2f} s "
-        f"(process {cache[0]['process_seconds']:.1f} s then {cache[1]['process_seconds']:.1f} s)"
+        "  first fit in a fresh process, no compilation cache (medians of "
+        f"{first['runs']}): {first['first ds.fit']['wall_seconds']:.2f} s wall, compile "
+        f"{first['first ds.fit']['compile_seconds']:.2f} s; a minimal jitted LM on the same "
+        f"residuals traces and compiles in {first['minimal LM']['compile_seconds']:.2f} s "
+        f"({first['first ds.fit']['wall_seconds'] / first['minimal LM']['compile_seconds']:.1f}x)"
+        f", solves in {1e3 * first['minimal LM']['seconds']:.2f} ms "
+        f"({first['minimal LM']['seconds'] / default['seconds']:.2f}x the default fit), "
+        f"{first['minimal LM']['steps']} steps"
+    )
+    print(
+        "  persistent compilation cache, `diffshade fit` processes: the first "
+        f"{cache['first']['process_seconds']:.2f} s (compile "
+        f"{cache['first']['compile_seconds']:.2f} s), then median "
+        f"{cache['later_median_seconds']:.2f} s of {cache['runs']}; `{JAX_ALONE}`: median "
+        f"{cache['jax_alone_median_seconds']:.2f} s (+"
+        f"{cache['later_median_seconds'] - cache['jax_alone_median_seconds']:.2f} s)"
     )
     only = bounds["diffuse only"]["seconds"]
     print(f"  a Lambert target (specular 0), {args.size}x{args.size}, warm solves (medians):")
@@ -425,6 +544,7 @@ def main() -> None:
                 "size": args.size,
                 "results": results,
                 "cache": cache,
+                "first": first,
                 "bounds": bounds,
                 "demo": demo,
             },

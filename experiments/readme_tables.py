@@ -178,6 +178,9 @@ def bench_fit(d: dict[str, Any]) -> str:
     adam = "Adam (optax, lr 1e-2), " + (
         "to 1e-6" if r[adam_key].get("reached_1e-6") else "5000 steps, not reaching 1e-6"
     )
+    cache, fresh = d["cache"], d["first"]
+    first, second = cache["first"]["compile_seconds"], cache["later"][0]["compile_seconds"]
+    lm, fresh_fit_wall = fresh["minimal LM"], fresh["first ds.fit"]["wall_seconds"]
     rows = [
         row("`ds.fit` default (bounded LM, separable)", "diffshade default fit", True),
         row("plain bounded LM over all 7", "diffshade plain solve", True),
@@ -192,8 +195,13 @@ def bench_fit(d: dict[str, Any]) -> str:
             False,
         ),
         row(adam, adam_key, True),
+        [
+            "minimal jitted LM (`MINIMAL_LM`: `jacfwd`, normal equations, one `while_loop`)",
+            f"{lm['seconds'] * 1e3:.1f} ms, {lm['steps']} steps",
+            f"{lm['seconds'] / base:.1f}x",
+            sci(lm["error"]),
+        ],
     ]
-    first, second = d["cache"][0]["compile_seconds"], d["cache"][1]["compile_seconds"]
     half = base / r["diffshade plain solve"]["seconds"]
     half_text = "about half" if 0.4 <= half <= 0.6 else f"{half:.1f}x"
     scipy = min(r[k]["seconds"] for k in r if k.startswith("scipy")) / base
@@ -226,9 +234,21 @@ def bench_fit(d: dict[str, Any]) -> str:
         ),
         table(["", "solve", "ratio", "error"], rows),
         para(
-            f"Compilation takes {first:.1f} s the first time; a second `diffshade fit` process "
-            "on the same problem finds the compiled code in the persistent cache and compiles "
-            f"in {second:.1f} s. The separable solve (colors in closed form, the solver only on "
+            f"A first `ds.fit` in a fresh process without a compilation cache takes "
+            f"{fresh_fit_wall:.1f} s (medians of {fresh['runs']} processes), "
+            f"{fresh_fit_wall / lm['compile_seconds']:.1f}x the {lm['compile_seconds']:.2f} s "
+            "in which the minimal LM traces and compiles (the aim: at most 2x). The minimal "
+            "LM closes over its fragments and target, so XLA folds the lighting's geometry "
+            f"into constants and it solves in {lm['seconds'] * 1e3:.1f} ms; `ds.fit` takes "
+            "them as arguments, so that one program serves every image of the problem's "
+            "structure. "
+            f"`diffshade fit` compiles for {first:.1f} s in its first process; the "
+            "next ones find the compiled code in the persistent cache (compile "
+            f"{second:.1f} s) and take {cache['later_median_seconds']:.1f} s each, "
+            f"{cache['later_median_seconds'] - cache['jax_alone_median_seconds']:+.1f} s from a "
+            "process that only imports JAX, equinox and optimistix and computes once "
+            f"({cache['jax_alone_median_seconds']:.1f} s; the aim: at most +0.5 s; medians of "
+            f"{cache['runs']}). The separable solve (colors in closed form, the solver only on "
             f"the shininess) takes {half_text} the plain solve. The aims of the "
             "time-to-an-answer issue (20x scipy, 50x Adam, a first fit in under a second) "
             f"{verdict}."

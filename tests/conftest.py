@@ -7,6 +7,7 @@ import atexit
 import os
 import shutil
 import tempfile
+from pathlib import Path
 
 import pytest
 
@@ -108,7 +109,62 @@ def pytest_collection_modifyitems(config, items):
         experiments = "quick_experiments" in getattr(item, "fixturenames", ())
         if item.nodeid in slow or experiments:
             item.add_marker(pytest.mark.slow)
-        if experiments:
-            # One worker runs them all under pytest-xdist (--dist loadgroup), so that the
-            # quick runs start once.
-            item.add_marker(pytest.mark.xdist_group("quick_experiments"))
+        # Under pytest-xdist (--dist loadgroup) one worker runs all the tests of the
+        # experiments' quick runs, so that those start once, and all the tests of a file
+        # otherwise: a file's tests share compiled programs (its scenes, sizes and free
+        # parameters), which two workers would each compile.
+        group = "quick_experiments" if experiments else item.nodeid.split("::")[0]
+        item.add_marker(pytest.mark.xdist_group(group))
+
+
+if os.environ.get("DIFFSHADE_TEST_COMPILE_LOG"):
+    # Where the suite's time goes: DIFFSHADE_TEST_COMPILE_LOG=FILE pytest ... appends one
+    # JSON line per test (its call's seconds and the seconds of JAX's compile events in
+    # it) to FILE, and one line per XLA compilation (the program's name, its seconds,
+    # and the diffshade or test line that started it) to FILE.programs.
+    import json
+    import logging
+    import re
+    import time
+    import traceback
+
+    from jax import monitoring
+
+    _LOG = os.environ["DIFFSHADE_TEST_COMPILE_LOG"]
+    _compiled = {"seconds": 0.0}
+
+    def _on_event(name, duration, **_):
+        if name.startswith("/jax/core/compile/"):
+            _compiled["seconds"] += duration
+
+    monitoring.register_event_duration_secs_listener(_on_event)
+
+    class _Programs(logging.Handler):
+        PATTERN = re.compile(r"Finished XLA compilation of jit\((.*)\) in ([0-9.e-]+) sec")
+
+        def emit(self, record):
+            m = self.PATTERN.match(record.getMessage())
+            if not m:
+                return
+            where = "?"
+            for frame in reversed(traceback.extract_stack()[:-1]):
+                if "conftest" not in frame.filename and any(
+                    f"/{d}/" in frame.filename for d in ("diffshade", "tests", "experiments")
+                ):
+                    where = f"{Path(frame.filename).name}:{frame.lineno}:{frame.name}"
+                    break
+            with open(_LOG + ".programs", "a") as f:
+                f.write(f"{m.group(1)} {m.group(2)} {where}\n")
+
+    jax.config.update("jax_log_compiles", True)
+    for _logger in ("jax._src.interpreters.pxla", "jax._src.dispatch", "jax._src.compiler"):
+        logging.getLogger(_logger).addHandler(_Programs())
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_call(item):
+        c0, t0 = _compiled["seconds"], time.perf_counter()
+        yield
+        seconds, compiled = time.perf_counter() - t0, _compiled["seconds"] - c0
+        row = {"id": item.nodeid, "s": seconds, "compile": compiled}
+        with open(_LOG, "a") as f:
+            f.write(json.dumps(row) + "\n")
