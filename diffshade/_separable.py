@@ -100,10 +100,16 @@ def nnls_solve(G: list[list[jax.Array]], b: list[jax.Array], tie: Any = 0.0) -> 
     the identity), so the number of operations is that of one K x K solve. Each color in
     a support costs ``tie`` (rounding): a larger support must be cheaper by more than that
     to win. Traceable and vmappable; the derivative is that of the chosen support's
-    solve. More unknowns: the unconstrained solution (the caller checks its sign)."""
-    K = len(b)
-    if K > NNLS_MAX_COLORS:
+    solve (:func:`_nnls_jvp`: one K x K solve, not one per support). More unknowns: the
+    unconstrained solution (the caller checks its sign)."""
+    if len(b) > NNLS_MAX_COLORS:
         return _spd_solve(G, b)
+    return _nnls(G, b, tie)
+
+
+@jax.custom_jvp
+def _nnls(G: list[list[jax.Array]], b: list[jax.Array], tie: Any) -> list[jax.Array]:
+    K = len(b)
     masks = np.array([[m >> k & 1 for k in range(K)] for m in range(1, 2**K)], bool)  # (S, K)
     on = [jnp.asarray(masks[:, k]).reshape(-1, *([1] * jnp.ndim(b[k]))) for k in range(K)]
     Gs = [
@@ -119,6 +125,28 @@ def nnls_solve(G: list[list[jax.Array]], b: list[jax.Array], tie: Any = 0.0) -> 
     cost = jnp.concatenate([jnp.zeros_like(cost[:1]), cost])
     pick = jax.nn.one_hot(jnp.argmin(cost, axis=0), cost.shape[0], axis=0, dtype=cost.dtype)
     return [jnp.sum(pick[1:] * x, axis=0) for x in xs]
+
+
+@_nnls.defjvp
+def _nnls_jvp(primals: tuple, tangents: tuple) -> tuple:
+    """The derivative of the chosen support's solve: on the support S (where x > 0),
+    ``G_SS dx_S = db_S - dG_S. x``, and ``dx = 0`` off it. Linear in the tangents, so
+    reverse mode transposes it."""
+    G, b, tie = primals
+    dG, db, _ = tangents
+    x = _nnls(G, b, tie)
+    K = len(b)
+    on = [x[k] > 0 for k in range(K)]
+    Gs = [
+        [jnp.where(on[i] & on[j], G[i][j], 1.0 if i == j else 0.0) for j in range(K)]
+        for i in range(K)
+    ]
+    rhs = [
+        jnp.where(on[i], db[i] - sum((dG[i][j] * x[j] for j in range(K)), 0.0), 0.0)
+        for i in range(K)
+    ]
+    dx = _spd_solve(Gs, rhs)
+    return x, [jnp.where(on[k], d, 0.0) for k, d in enumerate(dx)]
 
 
 def _separable(u_nonlinear: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:
