@@ -47,6 +47,7 @@ from ._fit import (
     check_options,
     closed_form_colors,
     default_solver,
+    view_neighbours,
 )
 from ._memory import check as check_memory
 from ._memory import fit_bytes
@@ -392,7 +393,13 @@ def fit_batch(
         quantum = max(quantum, q)
         sqrt_w = np.sqrt(w)
         templates.append(
-            _View(scene, frags, jnp.asarray(t[0], dtype), jnp.asarray(sqrt_w[0], dtype))
+            _View(
+                scene,
+                frags,
+                jnp.asarray(t[0], dtype),
+                jnp.asarray(sqrt_w[0], dtype),
+                nb=view_neighbours(scene, frags),
+            )
         )
         targets.append(t)
         weights.append(sqrt_w)

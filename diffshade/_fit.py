@@ -59,6 +59,7 @@ from ._report import FitResult, _rtol, _summarize, _target_eps, report, rounding
 from ._scene import Scene, cast
 from ._solver import BoundedLevenbergMarquardt
 from ._status import names as _status_names
+from ._verdict import neighbours
 
 STATUS_NAMES = tuple(_status_names())
 
@@ -273,9 +274,16 @@ def _prepare_view(
             target=jnp.asarray(target, dtype),
             sqrt_w=jnp.asarray(np.sqrt(weight), dtype),
             reduced=reduce_view(scene, frags, target, weight, dtype),
+            nb=view_neighbours(scene, frags),
         ),
         quantum,
     )
+
+
+def view_neighbours(scene: Scene, frags: Any) -> jax.Array:
+    """Each covered pixel's neighbours in the view (for the report's Moran sums)."""
+    vp = scene.viewport
+    return jnp.asarray(neighbours(np.asarray(frags.pixels), vp.height, vp.width))
 
 
 def _quantum(image: np.ndarray, is_8bit: bool, original: Any) -> float:

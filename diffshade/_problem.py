@@ -39,6 +39,9 @@ class _View(eqx.Module):
     sqrt_w: jax.Array
     # The per-vertex form of the view's residuals, for the solve (``_reduce``).
     reduced: Reduced | None = None
+    # Each sample's neighbours (``_verdict.neighbours``), for the report's Moran sums:
+    # computed once per view, not in every compiled report.
+    nb: jax.Array | None = None
 
 
 class _Problem(eqx.Module):

@@ -177,7 +177,9 @@ def summarize(theta: jax.Array, problem: _Problem) -> Summary:
         z = (r[k : k + rows * c] - mean).reshape(rows, c)
         on = ok[k : k + rows * c].reshape(rows, c)
         k += rows * c
-        nb = neighbours(v.frags.pixels, v.scene.viewport.height, v.scene.viewport.width)
+        nb = v.nb
+        if nb is None:
+            nb = neighbours(v.frags.pixels, v.scene.viewport.height, v.scene.viewport.width)
         sums = sums + moran_sums(z, on, nb)
     return Summary(count, jnp.sum(r * r), finite, R, sums)
 
