@@ -20,9 +20,11 @@ def pixel_ndc(width: int, height: int, dtype) -> tuple[Array, Array]:
     """NDC ``x`` and ``y`` of every pixel center, flattened row-major from the top row."""
     col = (np.arange(width) + 0.5) * (2.0 / width) - 1.0
     row = 1.0 - (np.arange(height) + 0.5) * (2.0 / height)
-    x = np.broadcast_to(col[None, :], (height, width)).reshape(-1)
-    y = np.broadcast_to(row[:, None], (height, width)).reshape(-1)
-    return jnp.asarray(x, dtype), jnp.asarray(y, dtype)
+    # Broadcast after the conversion: under jit, a row and a column are the program's
+    # constants, not an array of every pixel (which XLA compiles slowly).
+    x = jnp.broadcast_to(jnp.asarray(col, dtype)[None, :], (height, width)).reshape(-1)
+    y = jnp.broadcast_to(jnp.asarray(row, dtype)[:, None], (height, width)).reshape(-1)
+    return x, y
 
 
 def eye_rays(scene: Scene) -> tuple[Vec3, Vec3]:
