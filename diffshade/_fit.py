@@ -283,7 +283,7 @@ def _prepare_view(
 def view_neighbours(scene: Scene, frags: Any) -> jax.Array:
     """Each covered pixel's neighbours in the view (for the report's Moran sums)."""
     vp = scene.viewport
-    return jnp.asarray(neighbours(np.asarray(frags.pixels), vp.height, vp.width))
+    return jnp.asarray(neighbours(frags.pixels, vp.height, vp.width))
 
 
 def _quantum(image: np.ndarray, is_8bit: bool, original: Any) -> float:

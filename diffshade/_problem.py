@@ -37,11 +37,11 @@ class _View(eqx.Module):
     frags: Fragments | MeshFragments | Footprints
     target: jax.Array
     sqrt_w: jax.Array
-    # The per-vertex form of the view's residuals, for the solve (``_reduce``).
-    reduced: Reduced | None = None
     # Each sample's neighbours (``_verdict.neighbours``), for the report's Moran sums:
     # computed once per view, not in every compiled report.
-    nb: jax.Array | None = None
+    nb: jax.Array
+    # The per-vertex form of the view's residuals, for the solve (``_reduce``).
+    reduced: Reduced | None = None
 
 
 class _Problem(eqx.Module):

@@ -26,7 +26,7 @@ from ._params import Param, inject, lower_bound, split
 from ._problem import View, _Problem, jacobian
 from ._scene import Scene, cast
 from ._status import status_name
-from ._verdict import moran_from_sums, moran_sums, neighbours, verdict
+from ._verdict import moran_from_sums, moran_sums, verdict
 from ._verdict import sentence as verdict_sentence
 
 
@@ -177,10 +177,7 @@ def summarize(theta: jax.Array, problem: _Problem) -> Summary:
         z = (r[k : k + rows * c] - mean).reshape(rows, c)
         on = ok[k : k + rows * c].reshape(rows, c)
         k += rows * c
-        nb = v.nb
-        if nb is None:
-            nb = neighbours(v.frags.pixels, v.scene.viewport.height, v.scene.viewport.width)
-        sums = sums + moran_sums(z, on, nb)
+        sums = sums + moran_sums(z, on, v.nb)
     return Summary(count, jnp.sum(r * r), finite, R, sums)
 
 

@@ -44,31 +44,22 @@ def chi2_sf(x: float, k: float) -> float:
     return 0.5 * math.erfc(z / math.sqrt(2.0))
 
 
-def neighbours(pixels: Any, height: int, width: int) -> jax.Array:
+def neighbours(pixels: Any, height: int, width: int) -> np.ndarray:
     """For samples at the flat pixel indices ``pixels`` of a ``height x width`` image:
     the sample at the pixel to the right, below, to the left and above each one,
-    ``(4, n)``, -1 where that pixel has no sample (traceable; in NumPy for a NumPy
-    ``pixels``, as a fit computes it once per view)."""
-    if isinstance(pixels, np.ndarray):
-        xp = np
-        index = np.full(height * width, -1, np.int32)
-        index[pixels] = np.arange(pixels.shape[0], dtype=np.int32)
-    else:
-        xp = jnp
-        pixels = jnp.asarray(pixels)
-        index = (
-            jnp.full(height * width, -1, jnp.int32)
-            .at[pixels]
-            .set(jnp.arange(pixels.shape[0], dtype=jnp.int32))
-        )
+    ``(4, n)``, -1 where that pixel has no sample (NumPy: a fit computes it once per
+    view, with the view, not in its compiled programs)."""
+    pixels = np.asarray(pixels)
+    index = np.full(height * width, -1, np.int32)
+    index[pixels] = np.arange(pixels.shape[0], dtype=np.int32)
     y, x = pixels // width, pixels % width
     out = []
     for dy, dx in ((0, 1), (1, 0), (0, -1), (-1, 0)):
         yy, xx = y + dy, x + dx
         inside = (yy >= 0) & (yy < height) & (xx >= 0) & (xx < width)
-        j = index[xp.clip(yy, 0, height - 1) * width + xp.clip(xx, 0, width - 1)]
-        out.append(xp.where(inside, j, -1))
-    return xp.stack(out)
+        j = index[np.clip(yy, 0, height - 1) * width + np.clip(xx, 0, width - 1)]
+        out.append(np.where(inside, j, -1))
+    return np.stack(out)
 
 
 def moran_sums(z: Any, used: Any, nb: Any) -> jax.Array:

@@ -987,7 +987,11 @@ def test_summarize_against_finite_differences():
     target[5, 1] = np.nan  # a used residual that is not finite
     views = (
         _fit._View(
-            scene=v.scene, frags=v.frags, target=jnp.asarray(target), sqrt_w=jnp.asarray(sqrt_w)
+            scene=v.scene,
+            frags=v.frags,
+            target=jnp.asarray(target),
+            sqrt_w=jnp.asarray(sqrt_w),
+            nb=v.nb,
         ),
     )
     prob = _fit._Problem(views=views, params=problem.params, linear=())
@@ -1014,7 +1018,11 @@ def test_summarize_against_finite_differences():
     target[3, 0] = np.inf  # masked: does not make the summary not finite
     views = (
         _fit._View(
-            scene=v.scene, frags=v.frags, target=jnp.asarray(target), sqrt_w=jnp.asarray(sqrt_w)
+            scene=v.scene,
+            frags=v.frags,
+            target=jnp.asarray(target),
+            sqrt_w=jnp.asarray(sqrt_w),
+            nb=v.nb,
         ),
     )
     prob = _fit._Problem(views=views, params=problem.params, linear=())
@@ -1049,6 +1057,7 @@ def test_summarize_of_fewer_residuals_than_parameters_and_of_several_views():
         frags=v.frags,
         target=v.target,
         sqrt_w=v.sqrt_w * jnp.array([[0.0, 1.0, 0.0]]),
+        nb=v.nb,
     )
     single = _fit._Problem(views=(view,), params=one.params, linear=())
     s1 = _report._summarize(theta, single)
