@@ -570,6 +570,10 @@ class _Sharded:
         active = np.arange(len(rows))
         u = np.array(u, np.float64)
         first = min(self.round_steps, self.max_steps)
+        # The rows still going are compacted each round; in a small batch they are padded
+        # back to the first round's size instead, so that every round reuses its program.
+        size = _bucket(len(rows), len(self.devices))
+        size = size if size <= SMALL_BATCH * len(self.devices) else None
         for budget in (first, self.max_steps - first):
             if not len(active) or budget <= 0:
                 break
@@ -587,10 +591,6 @@ class _Sharded:
                     plain=plain,
                 )
 
-            # The rows still going, compacted; in a small batch, padded back to the
-            # first round's size instead, so that the round reuses its program.
-            size = _bucket(len(rows), len(self.devices))
-            size = size if size <= SMALL_BATCH * len(self.devices) else None
             th, cd, st, ok = self._sharded(solve, rows[active], u[active], size=size)
             theta[active], code[active], valid[active] = th, cd, ok
             steps[active] += st

@@ -231,14 +231,14 @@ def _run_solver(
     """Solve ``fn`` from ``y0``: bounds (``lower``) go to :class:`BoundedLevenbergMarquardt`
     (others solve bounded parameters as logarithms and get ``-inf`` here), and so does
     ``budget`` (a traced step limit below ``max_steps``; others take ``max_steps`` only)."""
+    # The bounded solver's first step evaluates the start (see its ``init``): not counted.
+    uncounted = 0
     if isinstance(solver, BoundedLevenbergMarquardt):
-        # Its first step evaluates the start (see its ``init``): not counted.
+        uncounted = 1
         options = {"lower": lower, **({} if budget is None else {"budget": budget})}
         sol = optx.least_squares(
             fn, solver, y0, problem, options, max_steps=max_steps + 1, throw=False
         )
-        value = jnp.where(jnp.all(jnp.isfinite(sol.value)), sol.value, y0)
-        return value, sol.result, jnp.maximum(sol.stats["num_steps"] - 1, 0)
     elif isinstance(solver, optx.AbstractLeastSquaresSolver):
         fn = _with_stored_jacobian(fn) if stored else fn
         sol = optx.least_squares(fn, solver, y0, problem, max_steps=max_steps, throw=False)
@@ -251,7 +251,7 @@ def _run_solver(
 
         sol = optx.minimise(loss, solver, y0, problem, max_steps=max_steps, throw=False)
     value = jnp.where(jnp.all(jnp.isfinite(sol.value)), sol.value, y0)
-    return value, sol.result, sol.stats["num_steps"]
+    return value, sol.result, jnp.maximum(sol.stats["num_steps"] - uncounted, 0)
 
 
 def separable_solve(

@@ -53,8 +53,7 @@ class _State(eqx.Module):
     lam: jax.Array
     nu: jax.Array
     step: jax.Array  # the next step's proposal (flat, projected)
-    first: jax.Array  # no linearization yet: the next step evaluates the start
-    count: jax.Array  # steps taken after the start's evaluation
+    count: jax.Array  # steps taken after the start's evaluation; -1 before it
     terminate: jax.Array
     result: optx.RESULTS
     aux: Any
@@ -125,8 +124,7 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             lam=jnp.asarray(self.initial_damping, y_flat.dtype),
             nu=jnp.asarray(2.0, y_flat.dtype),
             step=jnp.zeros_like(y_flat),
-            first=jnp.array(True),
-            count=jnp.array(0),
+            count=jnp.array(-1),
             terminate=jnp.array(False),
             result=optx.RESULTS.successful,
             aux=jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), aux_struct),
@@ -143,7 +141,7 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         cost_t = 0.5 * jnp.sum(r_t**2)
         predicted = -(state.g @ s + 0.5 * s @ (state.H @ s))
         rho = (cost - cost_t) / jnp.where(predicted > 0, predicted, 1.0)
-        first = state.first
+        first = state.count < 0
         accept = first | (finite & (predicted > 0) & (cost_t <= cost) & (rho > 1e-4))
         # Nielsen's damping update (none after evaluating the start).
         lam = jnp.where(
@@ -173,7 +171,7 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         # After the start's evaluation: stop where it is not finite, or where the first
         # proposal is already negligible.
         terminate = jnp.where(first, ~finite | self._small(y_n, nxt), terminate)
-        count = state.count + jnp.where(first, 0, 1)
+        count = state.count + 1
         budget = (options or {}).get("budget")
         spent = jnp.array(False) if budget is None else ~terminate & (count >= budget)
         new = _State(
@@ -184,7 +182,6 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             lam=lam.astype(state.lam.dtype),
             nu=nu,
             step=nxt,
-            first=jnp.array(False),
             count=count,
             terminate=terminate | spent,
             result=optx.RESULTS.where(
