@@ -119,12 +119,14 @@ def pytest_collection_modifyitems(config, items):
 
 if os.environ.get("DIFFSHADE_TEST_COMPILE_LOG"):
     # Where the suite's time goes: DIFFSHADE_TEST_COMPILE_LOG=FILE pytest ... appends one
-    # JSON line per test (its call's seconds and the seconds of JAX's compile events in
-    # it) to FILE, and one line per XLA compilation (the program's name, its seconds,
-    # and the diffshade or test line that started it) to FILE.programs.
+    # JSON line per test (its seconds from setup to teardown, its CPU seconds and its
+    # subprocesses', and the seconds of JAX's compile events in it) to FILE, and one line
+    # per XLA compilation (the program's name, its seconds, and the diffshade or test line
+    # that started it) to FILE.programs.
     import json
     import logging
     import re
+    import resource
     import time
     import traceback
 
@@ -160,11 +162,27 @@ if os.environ.get("DIFFSHADE_TEST_COMPILE_LOG"):
     for _logger in ("jax._src.interpreters.pxla", "jax._src.dispatch", "jax._src.compiler"):
         logging.getLogger(_logger).addHandler(_Programs())
 
+    def _cpu():
+        own, children = (
+            resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
+        )
+        return own.ru_utime + own.ru_stime, children.ru_utime + children.ru_stime
+
     @pytest.hookimpl(hookwrapper=True)
-    def pytest_runtest_call(item):
-        c0, t0 = _compiled["seconds"], time.perf_counter()
+    def pytest_runtest_protocol(item, nextitem):
+        # CPU seconds of the whole test (setup, call, teardown), its own and its
+        # subprocesses': unlike wall time, not inflated by what runs beside it.
+        c0, t0, (own0, kids0) = _compiled["seconds"], time.perf_counter(), _cpu()
         yield
-        seconds, compiled = time.perf_counter() - t0, _compiled["seconds"] - c0
-        row = {"id": item.nodeid, "s": seconds, "compile": compiled}
+        (own, kids), compiled = _cpu(), _compiled["seconds"] - c0
+        row = {
+            "id": item.nodeid,
+            "s": time.perf_counter() - t0,
+            "cpu": own - own0,
+            "cpu_children": kids - kids0,
+            "compile": compiled,
+            "worker": os.environ.get("PYTEST_XDIST_WORKER", ""),
+            "end": time.time(),
+        }
         with open(_LOG, "a") as f:
             f.write(json.dumps(row) + "\n")
