@@ -101,6 +101,11 @@ ROUND_STEPS = 6
 # program costs seconds, solving the padding rows of a small batch milliseconds.
 SMALL_BATCH = 64
 
+# No batch is padded to fewer rows than this (per device): batches of 1 to 8 items (a
+# small dataset, a resumed run's last items, a phase that only a few items reach) share
+# one program per phase instead of compiling one for each power of two below it.
+MIN_ROWS = 8
+
 
 def _put_values(scene: Scene, names: Sequence[Param], values: Sequence[jax.Array]) -> Scene:
     for p, v in zip(names, values, strict=True):
@@ -243,9 +248,10 @@ def _draw_starts(rng: np.random.Generator, params: Sequence[Param], base: np.nda
 
 
 def _bucket(n: int, multiple: int) -> int:
-    """The padded batch size for n items: a power of two, a multiple of the devices."""
+    """The padded batch size for n items: a power of two, at least :data:`MIN_ROWS`
+    per device, a multiple of the devices."""
     size = 1 << max(0, math.ceil(math.log2(max(n, 1))))
-    return max(multiple, -(-size // multiple) * multiple)
+    return max(multiple * MIN_ROWS, -(-size // multiple) * multiple)
 
 
 def _devices(mesh: jax.sharding.Mesh | None) -> list:

@@ -227,18 +227,32 @@ def _run_solver(
     lower: jax.Array,
     stored: bool = False,
     budget: jax.Array | None = None,
+    aux: Any = None,
 ):
     """Solve ``fn`` from ``y0``: bounds (``lower``) go to :class:`BoundedLevenbergMarquardt`
     (others solve bounded parameters as logarithms and get ``-inf`` here), and so does
-    ``budget`` (a traced step limit below ``max_steps``; others take ``max_steps`` only)."""
+    ``budget`` (a traced step limit below ``max_steps``; others take ``max_steps`` only).
+    With ``aux`` (``fn``'s form that also returns an aux), the bounded solver also returns
+    the aux at its result (others: None)."""
     # The bounded solver's first step evaluates the start (see its ``init``): not counted.
     uncounted = 0
     if isinstance(solver, BoundedLevenbergMarquardt):
         uncounted = 1
         options = {"lower": lower, **({} if budget is None else {"budget": budget})}
         sol = optx.least_squares(
-            fn, solver, y0, problem, options, max_steps=max_steps + 1, throw=False
+            fn if aux is None else aux,
+            solver,
+            y0,
+            problem,
+            options,
+            has_aux=aux is not None,
+            max_steps=max_steps + 1,
+            throw=False,
         )
+        if aux is not None:
+            # Its iterates are finite (a step that is not is never taken; a start that is
+            # not ends the solve there), so the aux is that of the value returned.
+            return sol.value, sol.result, jnp.maximum(sol.stats["num_steps"] - 1, 0), sol.aux
     elif isinstance(solver, optx.AbstractLeastSquaresSolver):
         fn = _with_stored_jacobian(fn) if stored else fn
         sol = optx.least_squares(fn, solver, y0, problem, max_steps=max_steps, throw=False)
@@ -251,7 +265,14 @@ def _run_solver(
 
         sol = optx.minimise(loss, solver, y0, problem, max_steps=max_steps, throw=False)
     value = jnp.where(jnp.all(jnp.isfinite(sol.value)), sol.value, y0)
-    return value, sol.result, jnp.maximum(sol.stats["num_steps"] - uncounted, 0)
+    steps = jnp.maximum(sol.stats["num_steps"] - uncounted, 0)
+    return (value, sol.result, steps) + ((None,) if aux is not None else ())
+
+
+def _separable_aux(u: jax.Array, problem: _Problem) -> tuple[jax.Array, tuple]:
+    """:func:`_separable`'s residuals, with its whole result as the aux."""
+    out = _separable(u, problem)
+    return out[0], out
 
 
 def separable_solve(
@@ -263,9 +284,10 @@ def separable_solve(
     nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
     parts = split(problem.params, u0)
     un0 = jnp.concatenate([parts[k] for k in nonlinear]) if nonlinear else u0[:0]
+    solved = None
     if nonlinear:
         lower = _lower([problem.params[k] for k in nonlinear], problem.log, u0.dtype)
-        un, result, steps = _run_solver(
+        un, result, steps, solved = _run_solver(
             lambda y, p: _separable(y, p)[0],
             solver,
             un0,
@@ -274,10 +296,13 @@ def separable_solve(
             lower,
             stored=True,
             budget=budget,
+            aux=_separable_aux,
         )
     else:
         un, result, steps = un0, optx.RESULTS.successful, jnp.array(0)
-    linear_res, theta_l = _separable(un, problem)
+    # The default solver returns the closed form at its result (no second evaluation of
+    # it in the program); others evaluate it again there.
+    linear_res, theta_l = _separable(un, problem) if solved is None else solved
     theta = _assemble(problem, un, theta_l)
     clamped = _residuals(theta, problem)
     gap = jnp.max(jnp.abs(clamped - linear_res))
@@ -329,14 +354,16 @@ def _scan_starts(problem: _Problem, u0: jax.Array) -> jax.Array | None:
     return jnp.tile(u0, (len(SHININESS_SCAN), 1)).at[:, at].set(grid)
 
 
-def scan_costs(problem: _Problem, starts: jax.Array) -> jax.Array:
-    """The residual sum of squares of each start, its colors solved in closed form."""
+def scan_costs(problem: _Problem, starts: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The residual sum of squares of each start, its colors solved in closed form, and
+    those colors."""
     nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
 
-    def cost(u: jax.Array) -> jax.Array:
+    def cost(u: jax.Array) -> tuple[jax.Array, jax.Array]:
         parts = split(problem.params, u)
         un = jnp.concatenate([parts[k] for k in nonlinear])
-        return _sum_of_squares(_separable(un, problem)[0])
+        res, theta_l = _separable(un, problem)
+        return _sum_of_squares(res), theta_l
 
     return jax.vmap(cost)(starts)
 
@@ -352,7 +379,7 @@ def shininess_scan(
     if starts is None:
         return u0, jnp.array(False), jnp.array(jnp.inf), jnp.array(jnp.inf)
     u_end = _unconstrained(problem.params, theta, problem.log)
-    costs = scan_costs(problem, jnp.concatenate([starts, u_end[None]]))
+    costs, colors = scan_costs(problem, jnp.concatenate([starts, u_end[None]]))
     found = jnp.any(jnp.isfinite(costs[:-1]))
     best = jnp.argmin(costs[:-1])
     # The start at the best shininess, its colors the closed form's there (the separable
@@ -360,7 +387,7 @@ def shininess_scan(
     nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
     parts = split(problem.params, starts[best])
     un = jnp.concatenate([parts[k] for k in nonlinear])
-    full = _assemble(problem, un, _separable(un, problem)[1])
+    full = _assemble(problem, un, colors[best])
     start = _unconstrained(problem.params, full, problem.log)
     start = jnp.where(jnp.all(jnp.isfinite(start)), start, starts[best])
     return jnp.where(found, start, u0), found, costs[best], costs[-1]
