@@ -4,6 +4,7 @@ Set before JAX starts its backend (nothing has computed yet when pytest imports 
 """
 
 import atexit
+import math
 import os
 import shutil
 import tempfile
@@ -103,6 +104,7 @@ def pytest_collection_modifyitems(config, items):
     from tests.mark_slow import LIST, read
 
     slow = set(read(LIST))
+    groups: dict[str, list] = {}
     for item in items:
         # The experiments' quick runs start together for whichever of their tests comes
         # first, so that test's own time says nothing: they are all slow.
@@ -115,6 +117,23 @@ def pytest_collection_modifyitems(config, items):
         # parameters), which two workers would each compile.
         group = "quick_experiments" if experiments else item.nodeid.split("::")[0]
         item.add_marker(pytest.mark.xdist_group(group))
+        groups.setdefault(group, []).append(item)
+
+    # The order groups are handed to workers in (pyproject.toml turns off pytest-xdist's
+    # own reordering, by number of tests): the experiments' quick runs first, so that
+    # their four processes run beside the rest of the suite, not after it; then the
+    # groups that cost most first (longest-first packing), their cost estimated as the
+    # number of tests plus 10 per test listed slow. Handed out by their number of
+    # tests, the quick runs' group came near the end (its processes started 303 s into
+    # a 435 s run, and the last test ended 46 s after the other worker's).
+    def cost(group):
+        return (
+            -math.inf
+            if group == "quick_experiments"
+            else -sum(1 + 10 * (item.nodeid in slow) for item in groups[group])
+        )
+
+    items[:] = [item for group in sorted(groups, key=cost) for item in groups[group]]
 
 
 if os.environ.get("DIFFSHADE_TEST_COMPILE_LOG"):
