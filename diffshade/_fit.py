@@ -49,7 +49,7 @@ from ._params import (
     Param,
     bilinear_pairs,
     initial,
-    inject,
+    inject_values,
     resolve,
 )
 from ._problem import View, _Problem, _unconstrained, _View
@@ -521,7 +521,7 @@ def _coarse_to_fine(views: list[View], free: Any, solver: Any, levels: int, **kw
         steps += result.steps
         current = [
             View(
-                inject(v.scene, params, jnp.asarray(result.values, v.scene.dtype)),
+                inject_values(v.scene, params, result.values),
                 v.image,
                 v.weight,
             )

@@ -232,6 +232,42 @@ def inject(scene: Scene, params: Sequence[Param], natural: jax.Array) -> Scene:
     return scene
 
 
+def inject_values(scene: Scene, params: Sequence[Param], natural: Any, dtype: Any = None) -> Scene:
+    """:func:`inject` for concrete values (a fit's result), with every floating leaf in
+    ``dtype`` (if given) as :func:`~diffshade._scene.cast` makes it: the leaves are
+    replaced in one flatten and unflatten of the scene, the new ones made on the host,
+    not by one device scatter and one ``eqx.tree_at`` per parameter (the same scene,
+    in a fraction of the time)."""
+    natural = np.asarray(natural)
+    paths, treedef = jax.tree_util.tree_flatten_with_path(scene)
+    leaves = [leaf for _, leaf in paths]
+    if dtype is not None:
+        leaves = [
+            leaf.astype(dtype)
+            if isinstance(leaf, jax.Array)
+            and jnp.issubdtype(leaf.dtype, jnp.floating)
+            and leaf.dtype != dtype
+            else leaf
+            for leaf in leaves
+        ]
+    where = {jax.tree_util.keystr(path).lstrip("."): i for i, (path, _) in enumerate(paths)}
+    k = 0
+    for p in params:
+        value = natural[k : k + p.size]
+        k += p.size
+        i = where[p.name]
+        leaf = np.asarray(leaves[i])
+        if p.kind in ("color", "position") and leaf.ndim == 1:
+            new = leaf.copy()
+            new[:3] = value
+        elif p.size == 3 and leaf.ndim == 0:  # a gray color put in with eqx.tree_at: RGBA now
+            new = np.concatenate([value, np.ones(1)])
+        else:
+            new = np.reshape(value, leaf.shape)
+        leaves[i] = jnp.asarray(new.astype(leaf.dtype))
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
 def initial(scene: Scene, params: Sequence[Param]) -> np.ndarray:
     """The natural starting values from ``scene``, with boundary starts moved inside."""
     values = []

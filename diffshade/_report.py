@@ -22,9 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._params import Param, inject, lower_bound, split
+from ._params import Param, inject_values, lower_bound, split
 from ._problem import View, _Problem, jacobian
-from ._scene import Scene, cast
+from ._scene import Scene
 from ._status import status_name
 from ._verdict import moran_from_sums, moran_sums, verdict
 from ._verdict import sentence as verdict_sentence
@@ -406,7 +406,7 @@ def report(
             )
         th = theta[i]
         fitted = [
-            inject(cast(v.scene, jnp.asarray(th).dtype), params, jnp.asarray(th))
+            inject_values(v.scene, params, th, jnp.asarray(th).dtype)
             for v in (views if scenes else [])
         ]
         results.append(

@@ -272,3 +272,39 @@ def test_cast_changes_every_float_leaf():
 
     s = ds.cast(ds.lecture_scene(), jnp.float32)
     assert s.dtype == jnp.float32 and ds.render(s).dtype == jnp.float32
+
+
+def test_fitted_values_go_into_the_scene_keeping_alpha_and_w():
+    """A fit's values in its scene (``inject_values``, the report's fast path): RGB and
+    xyz replaced, alpha and w kept, a gray 0-d color made RGBA, scalars replaced, every
+    floating leaf in the asked dtype; and the same scene as the traced ``inject``."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from diffshade._params import inject, inject_values, resolve
+
+    s = ds.Scene(
+        lights=[ds.Light(position=(1.0, 2.0, 3.0, 0.0))],
+        material=ds.Material(diffuse=(0.1, 0.2, 0.3, 0.7), shininess=5.0),
+    )
+    s = eqx.tree_at(lambda t: t.material.ambient, s, jnp.asarray(0.25))  # a gray 0-d color
+    free = "material.diffuse,material.ambient,lights[0].position,material.shininess"
+    params = resolve(s, free)
+    values = np.array([0.5, 0.6, 0.7, 0.1, 0.2, 0.3, -1.0, -2.0, -3.0, 40.0])
+    got = inject_values(s, params, values, jnp.float32)
+    assert arr(got.material.diffuse) == pytest.approx([0.5, 0.6, 0.7, 0.7])
+    assert arr(got.material.ambient) == pytest.approx([0.1, 0.2, 0.3, 1.0])
+    assert arr(got.lights[0].position) == [-1.0, -2.0, -3.0, 0.0]
+    assert float(got.material.shininess) == 40.0
+    assert arr(got.material.specular) == arr(s.material.specular)  # not free: unchanged
+    floating = [x for x in jax_leaves(got) if np.issubdtype(x.dtype, np.floating)]
+    assert floating and all(x.dtype == np.float32 for x in floating)
+    same = inject(ds.cast(s, jnp.float32), params, jnp.asarray(values, jnp.float32))
+    for a, b in zip(jax_leaves(got), jax_leaves(same), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def jax_leaves(tree):
+    import jax
+
+    return [np.asarray(x) for x in jax.tree.leaves(tree)]
