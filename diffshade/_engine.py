@@ -320,10 +320,19 @@ def plain_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, b
     return _natural(problem.params, u, problem.log), result, steps
 
 
-_solve_separable = eqx.filter_jit(separable_solve)
+@eqx.filter_jit
+def _solve_separable(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
+    """:func:`separable_solve` with its result as an integer code (made in the program,
+    not by an eager promotion afterwards)."""
+    theta, result, steps, valid = separable_solve(problem, u0, solver, max_steps)
+    return theta, status_code(result), steps, valid
 
 
-_solve_plain = eqx.filter_jit(plain_solve)
+@eqx.filter_jit
+def _solve_plain(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
+    """:func:`plain_solve` with its result as an integer code."""
+    theta, result, steps = plain_solve(problem, u0, solver, max_steps)
+    return theta, status_code(result), steps
 
 
 def _precision(dtype: Any) -> Any:
@@ -414,14 +423,14 @@ class _Single:
         return jnp.asarray(u[0], self.dtype)
 
     def separable(self, rows: np.ndarray, u: np.ndarray) -> tuple:
-        theta, result, steps, valid = _solve_separable(
+        theta, code, steps, valid = _solve_separable(
             self.problem, self._u(u), self.solver, self.max_steps
         )
-        return _rows(theta, status_code(result), steps, valid)
+        return _rows(theta, code, steps, valid)
 
     def plain(self, rows: np.ndarray, u: np.ndarray) -> tuple:
-        theta, result, steps = _solve_plain(self.problem, self._u(u), self.solver, self.max_steps)
-        return _rows(theta, status_code(result), steps)
+        theta, code, steps = _solve_plain(self.problem, self._u(u), self.solver, self.max_steps)
+        return _rows(theta, code, steps)
 
     def scan(self, rows: np.ndarray, u: np.ndarray, theta: np.ndarray) -> tuple:
         out = _shininess_scan(self.problem, self._u(u), jnp.asarray(theta[0], self.dtype))

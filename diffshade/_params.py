@@ -272,7 +272,13 @@ def initial(scene: Scene, params: Sequence[Param]) -> np.ndarray:
     """The natural starting values from ``scene``, with boundary starts moved inside."""
     values = []
     for p in params:
-        v = np.asarray(get(scene, p), dtype=float)
+        leaf = np.asarray(get_leaf(scene, p.name), dtype=float)  # on the host, as get does
+        if p.kind in ("color", "position") and leaf.ndim == 1:
+            v = leaf[:3]
+        elif p.size == 3 and leaf.ndim == 0:
+            v = np.broadcast_to(leaf, (3,))
+        else:
+            v = np.reshape(leaf, (p.size,))
         if p.kind != "position":
             v = np.maximum(v, BOUNDARY_OFFSET)
         values.append(v)
