@@ -323,9 +323,12 @@ def plain_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, b
 @eqx.filter_jit
 def _solve_separable(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
     """:func:`separable_solve` with its result as an integer code (made in the program,
-    not by an eager promotion afterwards)."""
+    not by an eager promotion afterwards) and the sum of squares of the residuals at
+    its result (the clamped ones it computes to check the closed form: XLA computes
+    them once), which the restart phase asks for next."""
     theta, result, steps, valid = separable_solve(problem, u0, solver, max_steps)
-    return theta, status_code(result), steps, valid
+    rss = _sum_of_squares(_residuals(theta, problem))
+    return theta, status_code(result), steps, valid, rss
 
 
 @eqx.filter_jit
@@ -415,6 +418,7 @@ class _Single:
         self.dtype = problem.views[0].target.dtype
         used = sum(int(np.sum(np.asarray(v.sqrt_w) > 0)) for v in problem.views)
         self._floor_rss = used * floor**2
+        self._rss_at: dict[bytes, float] = {}  # the separable solves' results' sums
 
     def floor_rss(self, rows: np.ndarray) -> np.ndarray:
         return np.full(len(rows), self._floor_rss)
@@ -423,10 +427,12 @@ class _Single:
         return jnp.asarray(u[0], self.dtype)
 
     def separable(self, rows: np.ndarray, u: np.ndarray) -> tuple:
-        theta, code, steps, valid = _solve_separable(
+        theta, code, steps, valid, rss = _solve_separable(
             self.problem, self._u(u), self.solver, self.max_steps
         )
-        return _rows(theta, code, steps, valid)
+        out = _rows(theta, code, steps, valid)
+        self._rss_at[out[0][0].tobytes()] = float(rss)
+        return out
 
     def plain(self, rows: np.ndarray, u: np.ndarray) -> tuple:
         theta, code, steps = _solve_plain(self.problem, self._u(u), self.solver, self.max_steps)
@@ -437,6 +443,9 @@ class _Single:
         return _rows(*out)
 
     def rss(self, rows: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        known = self._rss_at.get(np.asarray(theta[0]).tobytes())
+        if known is not None:  # where a separable solve ended: no program of its own
+            return np.array([known])
         return np.array([_rss(jnp.asarray(theta[0], self.dtype), self.problem)])
 
 

@@ -82,14 +82,22 @@ def test_a_start_with_non_finite_residuals_is_reported_and_left_alone():
     np.testing.assert_array_equal(sol.value, Y0)
 
 
-def test_a_small_batchs_later_round_reuses_the_first_rounds_program():
-    """Round budget 4 on the worker's 8 items (padded size 8): 5 end in the first round
-    (those of 4 steps, and the 3 without a solution), 3 go on; that round runs at the
-    first round's padded size, with the same compiled solve, not compacted to 4."""
+def test_a_small_batchs_later_round_reuses_the_first_rounds_program(monkeypatch):
+    """Round budget 4 on the worker's 8 items twice over (padded size 16): 10 end in the
+    first round (those of 4 steps, and the 6 without a solution), 6 go on; that round
+    runs at the first round's padded size (its compiled solve again), not compacted to
+    8. The sizes are those the solves are called with (what an earlier test compiled
+    does not matter)."""
     template, images, truth, lights = problem()
-    before = _batch._solve_jit._cache_size()
+    images, lights = np.concatenate([images, images]), np.concatenate([lights, lights])
+    sizes = []
+    real = _batch._solve_jit
+    monkeypatch.setattr(
+        _batch, "_solve_jit", lambda *a, **k: sizes.append(len(a[2])) or real(*a, **k)
+    )
     overrides = {"lights[0].position": lights}
     r = ds.fit_batch([(template, images)], FREE, round_steps=4, overrides=overrides)
-    assert r.rounds == 2 and sum(s > 4 for s in r.steps) == 3
-    assert _batch._solve_jit._cache_size() == before + 1
+    assert r.rounds == 2 and sum(s > 4 for s in r.steps) == 6
+    assert sizes == [16, 16]
     np.testing.assert_allclose(r.values[:5], truth[:5], rtol=1e-6)
+    np.testing.assert_allclose(r.values[8:13], truth[:5], rtol=1e-6)
