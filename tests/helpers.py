@@ -80,10 +80,13 @@ def run_cli(*args: str, cwd, env=None, timeout: int = 600) -> subprocess.Complet
     )
 
 
-def synth_dataset(root, n: int, size: int, seed: int = 0):
-    """A ``data_synth`` dataset of ``n`` samples at ``root``, made in-process."""
+def synth_dataset(root, n: int, size: int, seed: int = 0, preset: str = "general"):
+    """A ``data_synth`` dataset of ``n`` samples of ``preset`` at ``root``, made in-process
+    (``general``: each sample's structure drawn from a short list, so a few samples are
+    fitted as a few batches; ``lecture``: one structure, one batch)."""
     from data_synth.__main__ import main  # noqa: PLC0415
 
     args = ["--n", str(n), "--seed", str(seed), "--out", str(root), "--size", str(size)]
+    args += ["--preset", preset]
     assert main([*args, "--quiet"]) == 0
     return root

@@ -41,7 +41,8 @@ def one_line(err: str) -> str:
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    return synth_dataset(tmp_path_factory.mktemp("safety") / "D", 3, 16)
+    # One structure (one batch to compile): what these tests check is the files.
+    return synth_dataset(tmp_path_factory.mktemp("safety") / "D", 3, 16, preset="lecture")
 
 
 # ------------------------------------------------------------ fit-batch --out
