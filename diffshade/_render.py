@@ -7,6 +7,7 @@ runs the lighting equation on them and is the hot, differentiated path;
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -28,7 +29,18 @@ from ._lighting import Terms, channel, color_sum, combine, lighting_terms, verte
 from ._memory import check as check_memory
 from ._memory import max_memory, render_bytes
 from ._safe import Vec3
-from ._scene import Frustum, Material, Ortho, Perspective, Scene, Sphere, Viewport, _is_concrete
+from ._scene import (
+    Frustum,
+    LightModel,
+    Material,
+    Ortho,
+    Perspective,
+    Scene,
+    Sphere,
+    Viewport,
+    _is_concrete,
+    cast,
+)
 
 
 def _require_scene(scene: Any) -> None:
@@ -55,7 +67,8 @@ def fragments(scene: Scene) -> Fragments:
             "sample more than 16384 points across; use fewer samples"
         )
     if isinstance(scene.geometry, Sphere):
-        return _sphere_fragments(scene) if n == 1 else _sphere_footprints(scene)
+        lean = _without_lighting(scene)
+        return _sphere_fragments(lean) if n == 1 else _sphere_footprints(lean)
     if hasattr(scene.geometry, "mesh"):
         key = _camera_key(scene)
         stage = mesh_fragments if n == 1 else footprints
@@ -70,6 +83,22 @@ def fragments(scene: Scene) -> Fragments:
             _MESH_CACHE.pop(next(iter(_MESH_CACHE)))  # least recently used
         return frags
     raise ValueError(f"Scene.geometry: no renderer for {type(scene.geometry).__name__}")
+
+
+@functools.cache
+def _plain_lighting(dtype: Any) -> tuple[LightModel, Material]:
+    return cast(LightModel(), dtype), cast(Material(), dtype)
+
+
+def _without_lighting(scene: Scene) -> Scene:
+    """``scene`` with no lights and a default light model and material (in its dtype),
+    for the compiled geometry stage, which reads none of them: scenes that differ only
+    in their lighting (a model selection's candidates, a spot cone on or off) then share
+    one compiled ray cast instead of each compiling its own."""
+    light_model, material = _plain_lighting(jnp.dtype(scene.dtype))
+    return eqx.tree_at(
+        lambda s: (s.lights, s.light_model, s.material), scene, ((), light_model, material)
+    )
 
 
 # The analytic ray cast is many small operations: compiled, it is one call.
