@@ -87,7 +87,9 @@ def fragments(scene: Scene) -> Fragments:
 
 @functools.cache
 def _plain_lighting(dtype: Any) -> tuple[LightModel, Material]:
-    return cast(LightModel(), dtype), cast(Material(), dtype)
+    # Concrete even when first asked inside a transformation (cached for every later one).
+    with jax.ensure_compile_time_eval():
+        return cast(LightModel(), dtype), cast(Material(), dtype)
 
 
 def _without_lighting(scene: Scene) -> Scene:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import numpy as np
 import pytest
 
@@ -256,3 +257,31 @@ def test_terms_images():
 def test_mono_render_has_one_channel():
     s = ds.Scene(channels="mono", viewport=ds.Viewport(20, 10), lights=[ds.Light()])
     assert ds.render(s).shape == (10, 20, 1)
+
+
+def test_scenes_that_differ_in_lighting_share_the_compiled_ray_cast():
+    """The sphere's geometry stage is compiled without the lights and material (it reads
+    neither): another light, a spot cone or another material reuse its program, and the
+    stand-in lighting made first inside a transformation does not leak a tracer."""
+    import equinox as eqx
+
+    from diffshade import _render
+
+    _render._plain_lighting.cache_clear()
+    s = ds.lecture_scene(geometry=ds.Sphere(), viewport=ds.Viewport(13, 11))
+    traced = jax.jit(lambda d: ds.render(eqx.tree_at(lambda t: t.material.diffuse, s, d)))
+    np.testing.assert_allclose(traced(s.material.diffuse), ds.render(s), rtol=1e-12)
+    a = ds.fragments(s)
+    before = _render._sphere_fragments._cached._cache_size()
+    lit = eqx.tree_at(
+        lambda t: (t.lights, t.material),
+        s,
+        (
+            (ds.Light(position=(0, 0, 3, 1), spot_cutoff=30.0, spot_direction=(0, 0, -1)),),
+            ds.Material(specular=(1, 1, 1), shininess=3.0),
+        ),
+    )
+    b = ds.fragments(lit)
+    assert _render._sphere_fragments._cached._cache_size() == before
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
