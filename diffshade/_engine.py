@@ -233,7 +233,7 @@ def _run_solver(
     (others solve bounded parameters as logarithms and get ``-inf`` here), and so does
     ``budget`` (a traced step limit below ``max_steps``; others take ``max_steps`` only).
     With ``aux`` (``fn``'s form that also returns an aux), the bounded solver also returns
-    the aux at its result (others: None)."""
+    the residuals and the aux at its result (others: None)."""
     # The bounded solver's first step evaluates the start (see its ``init``): not counted.
     uncounted = 0
     if isinstance(solver, BoundedLevenbergMarquardt):
@@ -251,8 +251,10 @@ def _run_solver(
         )
         if aux is not None:
             # Its iterates are finite (a step that is not is never taken; a start that is
-            # not ends the solve there), so the aux is that of the value returned.
-            return sol.value, sol.result, jnp.maximum(sol.stats["num_steps"] - 1, 0), sol.aux
+            # not ends the solve there), so the aux and the residuals in its state are
+            # those of the value returned.
+            steps = jnp.maximum(sol.stats["num_steps"] - 1, 0)
+            return sol.value, sol.result, steps, (sol.state.r, sol.aux)
     elif isinstance(solver, optx.AbstractLeastSquaresSolver):
         fn = _with_stored_jacobian(fn) if stored else fn
         sol = optx.least_squares(fn, solver, y0, problem, max_steps=max_steps, throw=False)
@@ -267,12 +269,6 @@ def _run_solver(
     value = jnp.where(jnp.all(jnp.isfinite(sol.value)), sol.value, y0)
     steps = jnp.maximum(sol.stats["num_steps"] - uncounted, 0)
     return (value, sol.result, steps) + ((None,) if aux is not None else ())
-
-
-def _separable_aux(u: jax.Array, problem: _Problem) -> tuple[jax.Array, tuple]:
-    """:func:`_separable`'s residuals, with its whole result as the aux."""
-    out = _separable(u, problem)
-    return out[0], out
 
 
 def separable_solve(
@@ -296,7 +292,7 @@ def separable_solve(
             lower,
             stored=True,
             budget=budget,
-            aux=_separable_aux,
+            aux=_separable,  # the residuals, and the colors as the aux
         )
     else:
         un, result, steps = un0, optx.RESULTS.successful, jnp.array(0)
