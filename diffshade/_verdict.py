@@ -73,19 +73,22 @@ def moran_sums(z: Any, used: Any, nb: Any) -> jax.Array:
     z = jnp.asarray(z)
     used = jnp.asarray(used, bool)
     z = jnp.where(used, z, 0)
-    # Each sample's four neighbours' values and use in one gather (a smaller program
-    # than one gather per direction and array).
-    both = jnp.stack([z, used.astype(z.dtype)])  # (2, n, C)
-    near = both[:, jnp.maximum(nb, 0)]  # (2, 4, n, C): right, down, left, up
-    pairs = (nb >= 0)[:, :, None] & used[None] & (near[1] > 0)  # (4, n, C)
-    num = jnp.sum(jnp.where(pairs[:2], z[None] * near[0, :2], 0))
-    deg = jnp.sum(pairs.astype(z.dtype), axis=0)
+
+    def pair(k: int) -> tuple[jax.Array, jax.Array]:
+        j = jnp.maximum(nb[k], 0)
+        return (nb[k] >= 0)[:, None] & used & used[j], z[j]
+
+    right, z_right = pair(0)
+    down, z_down = pair(1)
+    left, up = pair(2)[0], pair(3)[0]
+    num = jnp.sum(jnp.where(right, z * z_right, 0)) + jnp.sum(jnp.where(down, z * z_down, 0))
+    deg = right.astype(z.dtype) + down + left + up
     return jnp.stack(
         [
             jnp.sum(used).astype(z.dtype),
             jnp.sum(z * z),
             num,
-            jnp.sum(pairs[:2]).astype(z.dtype),
+            (jnp.sum(right) + jnp.sum(down)).astype(z.dtype),
             jnp.sum(jnp.where(used, deg * deg, 0)),
         ]
     )
