@@ -69,14 +69,12 @@ def _linearize(fn: Callable, y: jax.Array, unravel: Callable, args: Any):
         return r, (r, aux)
 
     J, (r, aux) = jax.jacfwd(flat, has_aux=True)(y)
-    H, g = J.T @ J, J.T @ r
-    # A residual or a derivative that is not finite makes H, g or the sum of squares
-    # so (inf and NaN propagate through the products); checking these small results,
-    # not J and r elementwise, lets XLA fuse the Jacobian into its products (a smaller
-    # program: the plain step compiles in two thirds of the time). A step that is not
-    # finite is never taken, so its H and g are never used.
-    # (The caller checks the sum of squares.)
-    finite = jnp.all(jnp.isfinite(H)) & jnp.all(jnp.isfinite(g))
+    # Checked elementwise: checking only the small H and g lets XLA fuse the Jacobian
+    # into its products (the plain step's program compiles in 0.32 s instead of 0.37 s)
+    # but ran the 1000-item batch's solve 6% slower (bench_batch, alternating runs).
+    finite = jnp.all(jnp.isfinite(J)) & jnp.all(jnp.isfinite(r))
+    J = jnp.where(jnp.isfinite(J), J, 0.0)
+    H, g = J.T @ J, J.T @ jnp.where(jnp.isfinite(r), r, 0.0)
     return r, H, g, aux, finite
 
 
@@ -145,7 +143,6 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         r_t, H_t, g_t, aux_t, finite = _linearize(fn, y_t, unravel, args)
         cost = 0.5 * jnp.sum(state.r**2)
         cost_t = 0.5 * jnp.sum(r_t**2)
-        finite = finite & jnp.isfinite(cost_t)
         predicted = -(state.g @ s + 0.5 * s @ (state.H @ s))
         rho = (cost - cost_t) / jnp.where(predicted > 0, predicted, 1.0)
         first = state.count < 0
