@@ -146,7 +146,7 @@ def _one(
     """One item's solve (vmapped by the caller): a phase of ``_engine.drive``."""
     problem = _item_problem(batch, arrays)
     if separable and not plain:
-        theta, result, steps, valid = separable_solve(problem, u0, solver, max_steps, budget)
+        theta, result, steps, valid, _ = separable_solve(problem, u0, solver, max_steps, budget)
     else:
         theta, result, steps = plain_solve(problem, u0, solver, max_steps, budget)
         valid = jnp.array(True)

@@ -235,7 +235,7 @@ def _run_solver(
     With ``aux`` (``fn``'s form that also returns an aux), the bounded solver also returns
     the residuals and the aux at its result (others: None)."""
     # The bounded solver's first step evaluates the start (see its ``init``): not counted.
-    uncounted = 0
+    uncounted, at_result = 0, None
     if isinstance(solver, BoundedLevenbergMarquardt):
         uncounted = 1
         options = {"lower": lower, **({} if budget is None else {"budget": budget})}
@@ -249,12 +249,10 @@ def _run_solver(
             max_steps=max_steps + 1,
             throw=False,
         )
-        if aux is not None:
-            # Its iterates are finite (a step that is not is never taken; a start that is
-            # not ends the solve there), so the aux and the residuals in its state are
-            # those of the value returned.
-            steps = jnp.maximum(sol.stats["num_steps"] - 1, 0)
-            return sol.value, sol.result, steps, (sol.state.r, sol.aux)
+        # Its iterates are finite (a step that is not is never taken; a start that is not
+        # ends the solve there), so the residuals in its state and the aux are those of
+        # the value returned.
+        at_result = None if aux is None else (sol.state.r, sol.aux)
     elif isinstance(solver, optx.AbstractLeastSquaresSolver):
         fn = _with_stored_jacobian(fn) if stored else fn
         sol = optx.least_squares(fn, solver, y0, problem, max_steps=max_steps, throw=False)
@@ -268,7 +266,7 @@ def _run_solver(
         sol = optx.minimise(loss, solver, y0, problem, max_steps=max_steps, throw=False)
     value = jnp.where(jnp.all(jnp.isfinite(sol.value)), sol.value, y0)
     steps = jnp.maximum(sol.stats["num_steps"] - uncounted, 0)
-    return (value, sol.result, steps) + ((None,) if aux is not None else ())
+    return (value, sol.result, steps) + (() if aux is None else (at_result,))
 
 
 def separable_solve(
@@ -276,7 +274,8 @@ def separable_solve(
 ):
     """The separable solve: the nonlinear parameters by ``solver``, the colors in closed
     form. Also says whether the closed form holds at the result (colors >= 0 and the
-    clamp inactive on the pixels used: it assumes the unclamped, linear image)."""
+    clamp inactive on the pixels used: it assumes the unclamped, linear image), and
+    gives the sum of squares of the (clamped) residuals there."""
     nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
     parts = split(problem.params, u0)
     un0 = jnp.concatenate([parts[k] for k in nonlinear]) if nonlinear else u0[:0]
@@ -301,10 +300,11 @@ def separable_solve(
     linear_res, theta_l = _separable(un, problem) if solved is None else solved
     theta = _assemble(problem, un, theta_l)
     clamped = _residuals(theta, problem)
+    rss = _sum_of_squares(clamped)
     gap = jnp.max(jnp.abs(clamped - linear_res))
     tol = 100 * jnp.finfo(theta.dtype).eps * (1 + jnp.max(jnp.abs(clamped)))
     valid = (jnp.min(theta_l) >= 0) & (gap <= tol) & jnp.all(jnp.isfinite(theta))
-    return theta, result, steps, valid
+    return theta, result, steps, valid, rss
 
 
 def plain_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, budget: Any = None):
@@ -319,11 +319,8 @@ def plain_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, b
 @eqx.filter_jit
 def _solve_separable(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
     """:func:`separable_solve` with its result as an integer code (made in the program,
-    not by an eager promotion afterwards) and the sum of squares of the residuals at
-    its result (the clamped ones it computes to check the closed form: XLA computes
-    them once), which the restart phase asks for next."""
-    theta, result, steps, valid = separable_solve(problem, u0, solver, max_steps)
-    rss = _sum_of_squares(_residuals(theta, problem))
+    not by an eager promotion afterwards)."""
+    theta, result, steps, valid, rss = separable_solve(problem, u0, solver, max_steps)
     return theta, status_code(result), steps, valid, rss
 
 

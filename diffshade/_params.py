@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._scene import Scene
+from ._scene import Scene, cast
 
 BOUNDARY_OFFSET = 1e-3
 
@@ -136,26 +136,40 @@ def get_leaf(scene: Scene, name: str) -> jax.Array:
     return getattr(owner(scene), key)
 
 
-def get(scene: Scene, p: Param) -> jax.Array:
-    """The fitted numbers of ``p`` in ``scene``: RGB of a color, xyz of a position."""
-    leaf = get_leaf(scene, p.name)
+def _numbers(p: Param, leaf: Any, xp: Any = jnp) -> Any:
+    """The fitted numbers of ``p`` in its ``leaf``: RGB of a color, xyz of a position
+    (``xp``: ``jnp``, traceable, or ``np`` for concrete values on the host)."""
     if p.kind in ("color", "position") and leaf.ndim == 1:
         return leaf[:3]
     if p.size == 3 and leaf.ndim == 0:  # a gray color put in with eqx.tree_at
-        return jnp.broadcast_to(leaf, (3,))
-    return jnp.reshape(leaf, (p.size,))
+        return xp.broadcast_to(leaf, (3,))
+    return xp.reshape(leaf, (p.size,))
+
+
+def _with_numbers(p: Param, leaf: Any, value: Any, xp: Any = jnp) -> Any:
+    """``leaf`` with the numbers of ``p`` set to ``value`` (alpha and w kept), in the
+    leaf's dtype (``xp`` as for :func:`_numbers`)."""
+    value = xp.asarray(value).astype(leaf.dtype)
+    if p.kind in ("color", "position") and leaf.ndim == 1:
+        if xp is np:
+            new = leaf.copy()
+            new[:3] = value
+            return new
+        return leaf.at[:3].set(value)
+    if p.size == 3 and leaf.ndim == 0:  # a gray color put in with eqx.tree_at: RGBA now
+        return xp.concatenate([value, xp.ones((1,), leaf.dtype)])
+    return xp.reshape(value, leaf.shape)
+
+
+def get(scene: Scene, p: Param) -> jax.Array:
+    """The fitted numbers of ``p`` in ``scene``: RGB of a color, xyz of a position."""
+    return _numbers(p, get_leaf(scene, p.name))
 
 
 def put(scene: Scene, p: Param, value: jax.Array) -> Scene:
     """``scene`` with ``p`` set to ``value`` (alpha and w kept)."""
     owner, key = _owner(scene, p.name)
-    leaf = getattr(owner(scene), key)
-    if p.kind in ("color", "position") and leaf.ndim == 1:
-        new = leaf.at[:3].set(value.astype(leaf.dtype))
-    elif p.size == 3 and leaf.ndim == 0:  # a gray color put in with eqx.tree_at: RGBA now
-        new = jnp.concatenate([value.astype(leaf.dtype), jnp.ones((1,), leaf.dtype)])
-    else:
-        new = jnp.reshape(value, leaf.shape).astype(leaf.dtype)
+    new = _with_numbers(p, getattr(owner(scene), key), value)
     return eqx.tree_at(lambda s: getattr(owner(s), key), scene, new)
 
 
@@ -233,38 +247,18 @@ def inject(scene: Scene, params: Sequence[Param], natural: jax.Array) -> Scene:
 
 
 def inject_values(scene: Scene, params: Sequence[Param], natural: Any, dtype: Any = None) -> Scene:
-    """:func:`inject` for concrete values (a fit's result), with every floating leaf in
-    ``dtype`` (if given) as :func:`~diffshade._scene.cast` makes it: the leaves are
-    replaced in one flatten and unflatten of the scene, the new ones made on the host,
-    not by one device scatter and one ``eqx.tree_at`` per parameter (the same scene,
-    in a fraction of the time)."""
+    """:func:`inject` for concrete values (a fit's result), the scene first cast to
+    ``dtype`` if given: the leaves are replaced in one flatten and unflatten of the
+    scene, the new ones made on the host, not by one device scatter and one
+    ``eqx.tree_at`` per parameter (the same scene, in a fraction of the time)."""
+    scene = scene if dtype is None else cast(scene, dtype)
     natural = np.asarray(natural)
     paths, treedef = jax.tree_util.tree_flatten_with_path(scene)
     leaves = [leaf for _, leaf in paths]
-    if dtype is not None:
-        leaves = [
-            leaf.astype(dtype)
-            if isinstance(leaf, jax.Array)
-            and jnp.issubdtype(leaf.dtype, jnp.floating)
-            and leaf.dtype != dtype
-            else leaf
-            for leaf in leaves
-        ]
     where = {jax.tree_util.keystr(path).lstrip("."): i for i, (path, _) in enumerate(paths)}
-    k = 0
-    for p in params:
-        value = natural[k : k + p.size]
-        k += p.size
+    for p, value in zip(params, split(params, natural), strict=True):
         i = where[p.name]
-        leaf = np.asarray(leaves[i])
-        if p.kind in ("color", "position") and leaf.ndim == 1:
-            new = leaf.copy()
-            new[:3] = value
-        elif p.size == 3 and leaf.ndim == 0:  # a gray color put in with eqx.tree_at: RGBA now
-            new = np.concatenate([value, np.ones(1)])
-        else:
-            new = np.reshape(value, leaf.shape)
-        leaves[i] = jnp.asarray(new.astype(leaf.dtype))
+        leaves[i] = jnp.asarray(_with_numbers(p, np.asarray(leaves[i]), value, np))
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
@@ -272,13 +266,7 @@ def initial(scene: Scene, params: Sequence[Param]) -> np.ndarray:
     """The natural starting values from ``scene``, with boundary starts moved inside."""
     values = []
     for p in params:
-        leaf = np.asarray(get_leaf(scene, p.name), dtype=float)  # on the host, as get does
-        if p.kind in ("color", "position") and leaf.ndim == 1:
-            v = leaf[:3]
-        elif p.size == 3 and leaf.ndim == 0:
-            v = np.broadcast_to(leaf, (3,))
-        else:
-            v = np.reshape(leaf, (p.size,))
+        v = _numbers(p, np.asarray(get_leaf(scene, p.name), dtype=float), np)  # on the host
         if p.kind != "position":
             v = np.maximum(v, BOUNDARY_OFFSET)
         values.append(v)

@@ -738,10 +738,15 @@ def with_samples(scene: Scene, samples_per_pixel: int) -> Scene:
 
 
 def cast(scene: Scene, dtype: Any) -> Scene:
-    """Return ``scene`` with every floating leaf converted to ``dtype``."""
+    """Return ``scene`` with every floating leaf converted to ``dtype`` (leaves already
+    in it kept as they are: no conversion dispatched for them)."""
 
     def conv(x: Any) -> Any:
-        if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating):
+        if (
+            isinstance(x, jax.Array)
+            and jnp.issubdtype(x.dtype, jnp.floating)
+            and (x.dtype != dtype or x.weak_type)
+        ):
             return x.astype(dtype)
         return x
 
