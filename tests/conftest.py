@@ -33,6 +33,20 @@ os.environ.update(
     DIFFSHADE_CACHE=_CACHE,
 )
 
+# The suite checks results, not speed: its programs compile with LLVM's optimizations
+# off (XLA's own HLO passes still run; the results agree to rounding: a 64x64 sphere,
+# a 48x48 render and a 32x32 fit's values and errors, float64, at most 1.3e-14 apart,
+# a quarter of the numbers not bitwise equal). Measured back to back
+# on 2 cores, tests/test_fit.py, test_select.py and test_gradients.py one after another:
+# 125 s against 146-151 s (O2), CPU 152 s against 192-199 s; the programs run up to 4x
+# slower (a warm 128x128 fit: 15 ms against 4 ms), which costs less than it saves in
+# a suite that is mostly compilation. Set XLA_FLAGS=--xla_backend_optimization_level=2
+# to run it with the optimizations on; the experiments' quick runs get the same level.
+if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = " ".join(
+        [os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0"]
+    ).strip()
+
 import jax  # noqa: E402
 
 import diffshade as ds  # noqa: E402

@@ -23,7 +23,13 @@ class Started:
 
     def __init__(self, script: str, out: Path, *args: str, quick: bool = True) -> None:
         env = dict(os.environ)
-        env.pop("XLA_FLAGS", None)  # the script sets diffshade's own flags
+        # The script sets diffshade's own flags; the suite's optimization level goes
+        # along (tests/conftest.py: without LLVM's optimizations the quick runs of
+        # model_selection, identifiability and speed_vs_accuracy took 20-23% less CPU,
+        # stability the same).
+        level = [f for f in env.pop("XLA_FLAGS", "").split() if "optimization_level" in f]
+        if level:
+            env["XLA_FLAGS"] = " ".join(level)
         for name in ("JAX_COMPILATION_CACHE_DIR", "DIFFSHADE_CACHE"):
             env.pop(name, None)  # it measures compile times: no shared cache
         command = [sys.executable, str(EXPERIMENTS / script), *(["--quick"] if quick else [])]

@@ -162,9 +162,10 @@ def test_lighting_gradients_random_points(kind, specular_model):
     names = leaf_names(scene)
     dead = {names[j] for j in range(len(names)) if np.all(np.asarray(jf)[:, :, j] == 0)}
     assert dead == {nm for nm in names if expected_dead(nm, scene.lights[0])}
-    # And the framework's own checker, forward and reverse, at the first points.
-    for x in xs[:3]:
-        check_grads(f, (x,), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6, eps=1e-6)
+    # JAX's own checker (check_grads) is not run here: forward mode against reverse mode
+    # (1e-11) and against central differences (1e-6) at every point is what it checks,
+    # at fewer points and a looser tolerance; its programs were a fifth of the suite's
+    # gradient-test compile time. The image, mesh and footprint gradient tests run it.
 
 
 @pytest.mark.parametrize("kind", sorted(LIGHT_KINDS))
