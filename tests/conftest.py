@@ -33,19 +33,17 @@ os.environ.update(
     DIFFSHADE_CACHE=_CACHE,
 )
 
-# The suite checks results, not speed: its programs compile with LLVM's optimizations
-# off (XLA's own HLO passes still run; the results agree to rounding: a 64x64 sphere,
-# a 48x48 render and a 32x32 fit's values and errors, float64, at most 1.3e-14 apart,
-# a quarter of the numbers not bitwise equal). Measured back to back
-# on 2 cores, tests/test_fit.py, test_select.py and test_gradients.py one after another:
-# 125 s against 146-151 s (O2), CPU 152 s against 192-199 s; the programs run up to 4x
-# slower (a warm 128x128 fit: 15 ms against 4 ms), which costs less than it saves in
-# a suite that is mostly compilation. Set XLA_FLAGS=--xla_backend_optimization_level=2
-# to run it with the optimizations on; the experiments' quick runs get the same level.
-if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = " ".join(
-        [os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0"]
-    ).strip()
+# The suite checks results, not speed: its programs compile with most of XLA's
+# optimization work off (JAX's jax_disable_most_optimizations: LLVM at -O0, without its
+# expensive passes), and so do the commands and experiments it runs, which inherit the
+# variable. The results agree to rounding (a 64x64 sphere, a 48x48 render and a 32x32
+# fit's values and errors, float64: at most 1.3e-14 apart). Measured back to back on 2
+# cores, tests/test_fit.py, test_select.py and test_gradients.py one after another: 125 s
+# against 146-151 s, CPU 152 s against 192-199 s. The programs run up to 4x slower (a
+# warm 128x128 fit: 15 ms against 4 ms): tests that run many fits or samples are marked
+# ``optimized`` and compile with the optimizations on. JAX_DISABLE_MOST_OPTIMIZATIONS=0
+# runs the whole suite with them on.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 import jax  # noqa: E402
 
@@ -57,6 +55,21 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+@pytest.fixture(autouse=True)
+def _optimized(request):
+    """A test marked ``optimized`` compiles its programs with XLA's optimizations on (it
+    runs more than it compiles: see the top of this file)."""
+    if request.node.get_closest_marker("optimized") is None:
+        yield
+        return
+    before = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", False)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", before)
 
 
 @pytest.fixture(autouse=True)

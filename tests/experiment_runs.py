@@ -23,13 +23,11 @@ class Started:
 
     def __init__(self, script: str, out: Path, *args: str, quick: bool = True) -> None:
         env = dict(os.environ)
-        # The script sets diffshade's own flags; the suite's optimization level goes
-        # along (tests/conftest.py: without LLVM's optimizations the quick runs of
+        # The script sets diffshade's own XLA flags. JAX_DISABLE_MOST_OPTIMIZATIONS goes
+        # along (tests/conftest.py): without XLA's optimizations the quick runs of
         # model_selection, identifiability and speed_vs_accuracy took 20-23% less CPU,
-        # stability the same).
-        level = [f for f in env.pop("XLA_FLAGS", "").split() if "optimization_level" in f]
-        if level:
-            env["XLA_FLAGS"] = " ".join(level)
+        # stability's the same.
+        env.pop("XLA_FLAGS", None)
         for name in ("JAX_COMPILATION_CACHE_DIR", "DIFFSHADE_CACHE"):
             env.pop(name, None)  # it measures compile times: no shared cache
         command = [sys.executable, str(EXPERIMENTS / script), *(["--quick"] if quick else [])]

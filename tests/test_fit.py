@@ -201,6 +201,7 @@ def test_product_ambiguity_is_named(target):
     assert np.isfinite(r.stderr["material.shininess"])
 
 
+@pytest.mark.optimized  # it runs more than it compiles
 def test_calibration_of_standard_errors():
     """Gaussian noise sigma 0.01 (unclipped), 200 draws: the nominal 95% intervals
     contain the truth between 90% and 99% of the time for each parameter (a binomial

@@ -123,6 +123,7 @@ def test_exclude_edges_finds_a_silhouette_that_crosses_no_corner():
         np.testing.assert_array_equal(edge_pixels(scene).reshape(size, size), want)
 
 
+@pytest.mark.optimized  # it runs more than it compiles
 @pytest.mark.parametrize(
     "projection, modelview",
     [

@@ -593,6 +593,7 @@ def _write_json(path, data):
     os.replace(tmp, path)
 
 
+@pytest.mark.optimized  # it runs more than it compiles
 def test_msaa_4x_against_footprints(mesa, tmp_path_factory, record_property):
     """Mesa's 4x multisampling against diffshade's pixel footprints.
 

@@ -75,6 +75,7 @@ def test_moran_matches_its_definition_with_a_dense_weight_matrix():
     assert p == pytest.approx(p_expected, rel=1e-9)
 
 
+@pytest.mark.optimized  # it runs more than it compiles
 def test_moran_null_rate_and_power():
     """Independent Gaussian residuals (with holes, as a mask leaves them): the rejection
     rate at 1% over 400 images lies within the binomial band (at most 3%), and the mean
@@ -163,6 +164,7 @@ def test_absent_attenuation_ends_on_its_bound():
 # ------------------------------------------------------------------------- misfit
 
 
+@pytest.mark.optimized  # it runs more than it compiles
 def test_noise_alone_is_rarely_a_misfit():
     """diffshade's own render plus Gaussian noise (sigma 0.01), noise not given and
     given: 30 draws, at most 2 misfits each way (expected 0.3 at the 1% level;
