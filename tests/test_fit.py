@@ -14,6 +14,7 @@ from scipy import stats
 
 import diffshade as ds
 from diffshade import _engine, _fit, _params, _problem, _separable
+from diffshade.cli import main as cli_main
 from tests.helpers import run_cli
 
 FREE = "material.diffuse,material.specular,material.shininess"
@@ -341,7 +342,7 @@ def test_bad_fit_input(target):
         ds.fit([], FREE)
 
 
-def test_fit_command(tmp_path, target):
+def test_fit_command(tmp_path, target, capsys):
     truth = lecture()
     ds.write_image(tmp_path / "t.exr", target, scene=truth)
     d = ds.scene_to_dict(start_from(STARTS[0]))
@@ -375,10 +376,14 @@ def test_fit_command(tmp_path, target):
     )
     assert any((tmp_path / "cache").iterdir())
     assert again["compile_seconds"] < out["compile_seconds"]
-    table = run_cli(
-        "fit", "--free", FREE, "start.json", "t.exr", "--solver", "gn", cwd=tmp_path, env=env
-    )
-    assert table.returncode == 0 and "material.shininess" in table.stdout
-    assert "status successful" in table.stdout and "fitting" in table.stderr
-    bad = run_cli("fit", "--free", "material.colour", "start.json", "t.exr", cwd=tmp_path)
-    assert bad.returncode == 2 and "is not one of" in bad.stderr and "Traceback" not in bad.stderr
+    # The table and an error, in-process (the command's own entry point: no third and
+    # fourth process to start and compile in).
+    files = [str(tmp_path / "start.json"), str(tmp_path / "t.exr")]
+    capsys.readouterr()
+    assert cli_main(["fit", "--free", FREE, *files, "--solver", "gn"]) == 0
+    table = capsys.readouterr()
+    assert "material.shininess" in table.out
+    assert "status successful" in table.out and "fitting" in table.err
+    assert cli_main(["fit", "--free", "material.colour", *files]) == 2
+    bad = capsys.readouterr()
+    assert "is not one of" in bad.err and "Traceback" not in bad.err
