@@ -14,11 +14,10 @@ import pytest
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-# One persistent compilation cache for the commands the tests run (the same programs
-# compile once, not once per process; the test processes themselves go without it, see
-# below); a fresh folder per session, so that a run's times do not depend on an earlier
-# run. The experiments' runs measure compile times and go without it
-# (tests/experiment_runs.py).
+# One persistent compilation cache for the session and the commands it runs (the same
+# programs compile once, not once per process); a fresh folder per session, so that a
+# run's times do not depend on an earlier run. The experiments' runs measure compile
+# times and go without it (tests/experiment_runs.py).
 # Under pytest-xdist the workers inherit the controller's environment and share its
 # folder; the process that made it removes it.
 if os.environ.get("PYTEST_XDIST_WORKER") and os.environ.get("DIFFSHADE_TEST_CACHE"):
@@ -53,12 +52,9 @@ from tests.gl import reference as gl_reference  # noqa: E402  (before anything i
 
 ds.set_cpu_flags()
 jax.config.update("jax_enable_x64", True)
-# The test processes themselves keep compiled programs in memory only: the persistent
-# cache's lookups and writes cost more than its hits between the two workers save
-# (tests/test_select.py and test_gradients.py in one process: 59-62 s without it,
-# 66-71 s with it). The commands and experiments the tests start use it (the variables
-# above).
-jax.config.update("jax_enable_compilation_cache", False)
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 @pytest.fixture(autouse=True)
