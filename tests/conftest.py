@@ -40,9 +40,9 @@ os.environ.update(
 # fit's values and errors, float64: at most 1.3e-14 apart). Measured back to back on 2
 # cores, tests/test_fit.py, test_select.py and test_gradients.py one after another: 125 s
 # against 146-151 s, CPU 152 s against 192-199 s. The programs run up to 4x slower (a
-# warm 128x128 fit: 15 ms against 4 ms): tests that run many fits or samples are marked
-# ``optimized`` and compile with the optimizations on. JAX_DISABLE_MOST_OPTIMIZATIONS=0
-# runs the whole suite with them on.
+# warm 128x128 solve in float32: 15 ms against 4 ms): tests that run many fits or
+# samples are marked ``optimized`` and compile with the optimizations on.
+# JAX_DISABLE_MOST_OPTIMIZATIONS=0 runs the whole suite with them on.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 import jax  # noqa: E402
