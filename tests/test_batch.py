@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import diffshade as ds
+from diffshade.cli import main as cli_main
 from tests.batch_worker import FREE, problem
 from tests.helpers import run_cli
 
@@ -194,7 +195,7 @@ def test_separable_and_coarse_to_fine_agree_with_the_plain_solve():
         np.testing.assert_allclose(r.values, plain.values, rtol=1e-8)
 
 
-def test_fit_batch_command_writes_json_lines_and_resumes(tmp_path):
+def test_fit_batch_command_writes_json_lines_and_resumes(tmp_path, capsys):
     import data_synth
 
     data = tmp_path / "data"
@@ -229,8 +230,9 @@ def test_fit_batch_command_writes_json_lines_and_resumes(tmp_path):
     # An interrupted run: two results and half a line. The rerun skips the finished items.
     text = out.read_text().splitlines()
     out.write_text("\n".join(text[:3]) + "\n" + text[3][:20])
-    r = run_cli(*cmd, cwd=tmp_path, env=env)
-    assert r.returncode == 0, r.stderr
-    assert "2 already done" in r.stderr
+    # The rerun in-process, through the command's entry point.
+    capsys.readouterr()
+    assert cli_main(cmd) == 0
+    assert "2 already done" in capsys.readouterr().err
     again = [json.loads(line) for line in out.read_text().splitlines()[1:]]
     assert sorted(line["id"] for line in again) == sorted(truth)

@@ -7,6 +7,7 @@ import json
 import numpy as np
 
 import diffshade as ds
+from diffshade.cli import main as cli_main
 from tests.helpers import run_cli
 
 
@@ -53,11 +54,15 @@ def test_render_command(tmp_path):
     )
 
 
-def test_render_errors_are_one_line_and_exit_2(tmp_path):
+def test_render_errors_are_one_line_and_exit_2(tmp_path, capsys):
+    """In-process, through the command's entry point (the exit status is main's return
+    value; test_render_command runs the real process)."""
     (tmp_path / "bad.json").write_text(json.dumps({"material": {"shinyness": 3}}))
-    r = run("render", "bad.json", "-o", "x.png", cwd=tmp_path)
-    assert r.returncode == 2
-    assert "did you mean 'shininess'" in r.stderr and "Traceback" not in r.stderr
-    r = run("render", "missing.json", "-o", "x.png", cwd=tmp_path)
-    assert r.returncode == 2 and "scene file not found" in r.stderr
+    out = str(tmp_path / "x.png")
+    assert cli_main(["render", str(tmp_path / "bad.json"), "-o", out]) == 2
+    err = capsys.readouterr().err
+    assert "did you mean 'shininess'" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+    assert cli_main(["render", str(tmp_path / "missing.json"), "-o", out]) == 2
+    assert "scene file not found" in capsys.readouterr().err
     assert not (tmp_path / "x.png").exists()

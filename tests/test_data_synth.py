@@ -24,6 +24,7 @@ import data_synth
 import data_synth._generate as generator
 import diffshade as ds
 from data_synth import DatasetError
+from data_synth.__main__ import main as synth_main
 from diffshade._progress import Progress
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -389,7 +390,7 @@ def cli(*args: str) -> subprocess.CompletedProcess:
     )
 
 
-def test_command_line(tmp_path):
+def test_command_line(tmp_path, capsys):
     args = ["--n", "2", "--seed", "4", "--preset", "lecture", "--size", "16"]
     args += ["--noise", "gaussian:0.01", "--bits", "8"]
     r = cli(*args, "--out", str(tmp_path / "cli"))
@@ -399,8 +400,15 @@ def test_command_line(tmp_path):
         tmp_path / "api", 2, 4, "lecture", "gaussian:0.01", 8, 16, progress=False
     )  # with jax_enable_x64, in this process: the same bytes
     assert files(tmp_path / "cli") == files(tmp_path / "api")
-    r = cli(*args, "--out", str(tmp_path / "cli"))
-    assert r.returncode == 1 and "--resume" in r.stderr and "Traceback" not in r.stderr
-    r = cli("--n", "2", "--seed", "4", "--out", str(tmp_path / "x"), "--noise", "gauss:1")
-    assert r.returncode == 2 and "--noise" in r.stderr and "gaussian:SIGMA" in r.stderr
-    assert "Traceback" not in r.stderr and not (tmp_path / "x").exists()
+    # The error paths in-process, through the command's entry point.
+    capsys.readouterr()
+    assert synth_main([*args, "--out", str(tmp_path / "cli")]) == 1
+    err = capsys.readouterr().err
+    assert "--resume" in err and "Traceback" not in err
+    bad = ["--n", "2", "--seed", "4", "--out", str(tmp_path / "x"), "--noise", "gauss:1"]
+    with pytest.raises(SystemExit) as exit_:  # argparse's usage error
+        synth_main(bad)
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "--noise" in err and "gaussian:SIGMA" in err
+    assert "Traceback" not in err and not (tmp_path / "x").exists()
