@@ -15,14 +15,17 @@ def run(*args, cwd):
     return run_cli(*args, cwd=cwd, timeout=300)
 
 
-def test_demo_renders_the_lecture_sphere_and_fits_it_back(tmp_path):
-    r = run("demo", cwd=tmp_path)
-    assert r.returncode == 0, r.stderr
-    assert "glutSolidSphere(1.0, 20, 16)" in r.stdout and "rendered:" in r.stdout
-    assert "from a perturbed start: successful" in r.stdout and "recovered" in r.stdout
+def test_demo_renders_the_lecture_sphere_and_fits_it_back(tmp_path, monkeypatch, capsys):
+    """In-process, through the command's entry point, in ``tmp_path`` (where it writes)."""
+    monkeypatch.chdir(tmp_path)
+    capsys.readouterr()
+    assert cli_main(["demo"]) == 0
+    stdout = capsys.readouterr().out
+    assert "glutSolidSphere(1.0, 20, 16)" in stdout and "rendered:" in stdout
+    assert "from a perturbed start: successful" in stdout and "recovered" in stdout
     # solved per vertex (the image is linear in the clamped vertex colors): few steps
-    steps = int(r.stdout.split("from a perturbed start: successful, ")[1].split(" steps")[0])
-    assert steps <= 15, r.stdout
+    steps = int(stdout.split("from a perturbed start: successful, ")[1].split(" steps")[0])
+    assert steps <= 15, stdout
     img = ds.read_image(tmp_path / "lecture_sphere.png")
     assert img.shape == (500, 500, 3)
     scene = ds.read_image_scene(tmp_path / "lecture_sphere.exr")
@@ -33,7 +36,7 @@ def test_demo_renders_the_lecture_sphere_and_fits_it_back(tmp_path):
     assert sheet.shape == (500, 1500, 3)
     assert sheet[:, 1000:].max() < 0.05  # |fit - target| x 10^4 stays dark: a close fit
     # the recovered values as printed
-    line = next(x for x in r.stdout.splitlines() if x.strip().startswith("material.shininess"))
+    line = next(x for x in stdout.splitlines() if x.strip().startswith("material.shininess"))
     assert line.split()[-2] == "25"
 
 

@@ -14,7 +14,6 @@ from PIL import Image
 import diffshade as ds
 from diffshade._io import read_image_alpha
 from diffshade.cli import main
-from tests.helpers import run_cli
 
 SCENE = {
     "viewport": {"width": 48, "height": 48},
@@ -264,19 +263,22 @@ def test_written_fit_residual_and_sheet(tmp_path, scene_file, capsys):
     assert np.abs(diff).max() <= 1  # float32 rounding can move a value across a step
 
 
-def test_outputs_of_several_views_are_numbered(tmp_path, scene_file):
+def test_outputs_of_several_views_are_numbered(tmp_path, scene_file, monkeypatch, capsys):
     ds.write_image(tmp_path / "t.png", render((0.3, 0.6, 0.4)))
-    r = run_cli(
-        *("fit", "--free", FREE, "s.json", "t.png", "s.json", "t.png"),
-        *("--write-fit", "fit.exr", "--sheet", "sheet.png"),
-        cwd=tmp_path,
-        timeout=300,
+    monkeypatch.chdir(tmp_path)  # in-process, through the command's entry point
+    capsys.readouterr()
+    code = main(
+        [
+            *("fit", "--free", FREE, "s.json", "t.png", "s.json", "t.png"),
+            *("--write-fit", "fit.exr", "--sheet", "sheet.png"),
+        ]
     )
-    assert r.returncode == 0, r.stderr
+    stdout = capsys.readouterr().out
+    assert code == 0
     for name in ("fit-0.exr", "fit-1.exr", "sheet-0.png", "sheet-1.png"):
-        assert f"wrote {name}: " in r.stdout
+        assert f"wrote {name}: " in stdout
         assert (tmp_path / name).is_file()
-    assert "target | fit | |fit - target| x " in r.stdout
+    assert "target | fit | |fit - target| x " in stdout
     assert not (tmp_path / "fit.exr").exists()
 
 
