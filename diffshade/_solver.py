@@ -72,9 +72,10 @@ def _linearize(fn: Callable, y: jax.Array, unravel: Callable, args: Any):
     # Checked elementwise: checking only the small H and g lets XLA fuse the Jacobian
     # into its products (the plain step's program compiles in 0.32 s instead of 0.37 s)
     # but ran the 1000-item batch's solve 6% slower (bench_batch, alternating runs).
-    finite = jnp.all(jnp.isfinite(J)) & jnp.all(jnp.isfinite(r))
-    J = jnp.where(jnp.isfinite(J), J, 0.0)
-    H, g = J.T @ J, J.T @ jnp.where(jnp.isfinite(r), r, 0.0)
+    ok_J, ok_r = jnp.isfinite(J), jnp.isfinite(r)
+    finite = jnp.all(ok_J) & jnp.all(ok_r)
+    J = jnp.where(ok_J, J, 0.0)
+    H, g = J.T @ J, J.T @ jnp.where(ok_r, r, 0.0)
     return r, H, g, aux, finite
 
 

@@ -74,14 +74,10 @@ def moran_sums(z: Any, used: Any, nb: Any) -> jax.Array:
     used = jnp.asarray(used, bool)
     z = jnp.where(used, z, 0)
 
-    def pair(k: int) -> tuple[jax.Array, jax.Array]:
-        j = jnp.maximum(nb[k], 0)
-        return (nb[k] >= 0)[:, None] & used & used[j], z[j]
-
-    right, z_right = pair(0)
-    down, z_down = pair(1)
-    left, up = pair(2)[0], pair(3)[0]
-    num = jnp.sum(jnp.where(right, z * z_right, 0)) + jnp.sum(jnp.where(down, z * z_down, 0))
+    at = jnp.maximum(nb, 0)  # (4, n): right, down, left, up (clipped where outside)
+    right, down, left, up = ((nb[k] >= 0)[:, None] & used & used[at[k]] for k in range(4))
+    # Each pair once: the right and down neighbours' values only.
+    num = jnp.sum(jnp.where(right, z * z[at[0]], 0)) + jnp.sum(jnp.where(down, z * z[at[1]], 0))
     deg = right.astype(z.dtype) + down + left + up
     return jnp.stack(
         [
