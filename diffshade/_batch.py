@@ -47,7 +47,6 @@ from ._fit import (
     check_options,
     closed_form_colors,
     default_solver,
-    view_neighbours,
 )
 from ._memory import check as check_memory
 from ._memory import fit_bytes
@@ -386,7 +385,7 @@ def fit_batch(
     templates = []
     quantum = 0.0
     for k, v in enumerate(views):
-        scene, frags, t, w, q = _prepare(
+        scene, frags, nb, t, w, q = _prepare(
             k,
             v,
             dtype,
@@ -404,7 +403,7 @@ def fit_batch(
                 frags,
                 jnp.asarray(t[0], dtype),
                 jnp.asarray(sqrt_w[0], dtype),
-                nb=view_neighbours(scene, frags),
+                nb=nb,
             )
         )
         targets.append(t)

@@ -42,7 +42,7 @@ import numpy as np
 import optimistix as optx
 
 from ._edges import edge_pixels
-from ._engine import _precision, _solve
+from ._engine import _precision, _solve, to_solved
 from ._memory import check as check_memory
 from ._memory import fit_bytes
 from ._params import (
@@ -52,8 +52,9 @@ from ._params import (
     inject_values,
     resolve,
 )
-from ._problem import View, _Problem, _unconstrained, _View
+from ._problem import View, _Problem, _View
 from ._reduce import reduce_view
+from ._render import _camera_key
 from ._render import fragments as compute_fragments
 from ._report import FitResult, _rtol, _summarize, _target_eps, report, rounding_floor
 from ._scene import Scene, cast
@@ -154,12 +155,12 @@ def _prepare(
     *,
     exclude_edges: bool = False,
     luminance: bool = False,
-) -> tuple[Scene, Any, np.ndarray, np.ndarray, float]:
-    """A view's scene (cast to ``dtype``), its compacted fragments, and the targets and
-    weights over the covered pixels, ``(n, c)`` each (``(B, n, c)`` with ``batch``: the
-    image, and the weight if given, then have a leading batch axis); and the targets'
-    quantization (see :func:`_quantum`). The target's channels are matched to the
-    scene's by :func:`_channels`."""
+) -> tuple[Scene, Any, jax.Array, np.ndarray, np.ndarray, float]:
+    """A view's scene (cast to ``dtype``), its compacted fragments and their neighbours
+    (:func:`covered`), and the targets and weights over the covered pixels, ``(n, c)``
+    each (``(B, n, c)`` with ``batch``: the image, and the weight if given, then have a
+    leading batch axis); and the targets' quantization (see :func:`_quantum`). The
+    target's channels are matched to the scene's by :func:`_channels`."""
     scene = cast(view.scene, dtype)
     c = scene.shape[2]
     h, w = scene.viewport.height, scene.viewport.width
@@ -181,7 +182,7 @@ def _prepare(
     image = _channels(k, image, scene, quantum, luminance)
     if srgb:
         image = srgb_to_linear(image)
-    frags = compute_fragments(scene).compact()
+    frags, nb = covered(scene)
     pix = np.asarray(frags.pixels)
     target = image.reshape(*lead, -1, c)[..., pix, :]
     weight = np.ones_like(target)
@@ -205,7 +206,32 @@ def _prepare(
         weight[target >= 1.0 - 1e-7] = 0.0
     if exclude_edges:
         weight[..., edge_pixels(scene)[pix], :] = 0.0
-    return scene, frags, target, weight, quantum
+    return scene, frags, nb, target, weight, quantum
+
+
+# The covered pixels' fragments and neighbours by what the geometry stage reads
+# (``_render._camera_key``): another fit from the same camera (a loop of fits over
+# images, a model selection's candidates, a benchmark's warm calls) reuses them instead
+# of ray casting (or rasterizing), compacting and indexing again (at 128x128 about 4 of
+# a warm fit's 14 ms). Least recently used entries go first beyond _COVERED_BYTES.
+_COVERED: dict[tuple, tuple[Any, jax.Array]] = {}
+_COVERED_BYTES = 128 * 2**20
+
+
+def covered(scene: Scene) -> tuple[Any, jax.Array]:
+    """The compacted fragments of ``scene`` (concrete) and each covered pixel's
+    neighbours (:func:`view_neighbours`), from the cache where the camera was seen."""
+    key = _camera_key(scene)
+    hit = None if key is None else _COVERED.pop(key, None)
+    if hit is None:
+        frags = compute_fragments(scene).compact()
+        hit = (frags, view_neighbours(scene, frags))
+    if key is not None:
+        _COVERED[key] = hit  # most recently used last
+        size = lambda: sum(x.nbytes for f in _COVERED.values() for x in jax.tree.leaves(f))
+        while len(_COVERED) > 1 and size() > _COVERED_BYTES:
+            _COVERED.pop(next(iter(_COVERED)))
+    return hit
 
 
 def _is_gray(scene: Scene) -> bool:
@@ -264,17 +290,19 @@ def _channels(
 def _prepare_view(
     k: int, view: View, dtype: Any, exclude_saturated: bool, srgb: bool, **options: bool
 ) -> tuple[_View, float]:
-    scene, frags, target, weight, quantum = _prepare(
+    scene, frags, nb, target, weight, quantum = _prepare(
         k, view, dtype, exclude_saturated, srgb, **options
     )
+    host = (np.asarray(target, dtype), np.sqrt(weight).astype(dtype))
+    target_d, sqrt_w = jax.device_put(host)  # one transfer for both
     return (
         _View(
             scene=scene,
             frags=frags,
-            target=jnp.asarray(target, dtype),
-            sqrt_w=jnp.asarray(np.sqrt(weight), dtype),
+            target=target_d,
+            sqrt_w=sqrt_w,
             reduced=reduce_view(scene, frags, target, weight, dtype),
-            nb=view_neighbours(scene, frags),
+            nb=nb,
         ),
         quantum,
     )
@@ -288,10 +316,12 @@ def view_neighbours(scene: Scene, frags: Any) -> jax.Array:
 
 def _quantum(image: np.ndarray, is_8bit: bool, original: Any) -> float:
     """The target's quantization noise (standard deviation of a uniform rounding error)."""
+    levels = image * 255
     if is_8bit or (
-        np.all(np.isfinite(image))
-        and np.allclose(image * 255, np.round(image * 255), atol=1e-6)
-        and image.size > 16
+        image.size > 16
+        and np.all(np.isfinite(levels))
+        # np.allclose(levels, np.round(levels), atol=1e-6) in one pass
+        and np.all(np.abs(levels - np.round(levels)) <= 1e-6 + 1e-5 * np.abs(np.round(levels)))
     ):
         return 1 / 255 / math.sqrt(12)
     eps = (
@@ -418,9 +448,7 @@ def fit(
     if separable == "auto" and all(v.reduced is not None for v in problem.views):
         use_separable = False  # per vertex (see the docstring)
     quantum = max(p[1] for p in prepared)
-    u0 = jnp.asarray(
-        _unconstrained(params, jnp.asarray(initial(first, params), dtype), problem.log), dtype
-    )
+    u0 = to_solved(params, initial(first, params)[None], problem.log)[0]  # as fit_batch
     floor = rounding_floor([v.image for v in views], quantum, dtype, _rtol(solver))
     with _precision(dtype), _CompileClock() as clock:
         t0 = time.perf_counter()

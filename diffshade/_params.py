@@ -256,9 +256,13 @@ def inject_values(scene: Scene, params: Sequence[Param], natural: Any, dtype: An
     paths, treedef = jax.tree_util.tree_flatten_with_path(scene)
     leaves = [leaf for _, leaf in paths]
     where = {jax.tree_util.keystr(path).lstrip("."): i for i, (path, _) in enumerate(paths)}
-    for p, value in zip(params, split(params, natural), strict=True):
-        i = where[p.name]
-        leaves[i] = jnp.asarray(_with_numbers(p, np.asarray(leaves[i]), value, np))
+    at = [where[p.name] for p in params]
+    host = [
+        _with_numbers(p, np.asarray(leaves[i]), value, np)
+        for p, i, value in zip(params, at, split(params, natural), strict=True)
+    ]
+    for i, leaf in zip(at, jax.device_put(host), strict=True):  # one transfer for all
+        leaves[i] = leaf
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 

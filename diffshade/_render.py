@@ -120,12 +120,15 @@ def _cache_bytes() -> int:
 
 
 def _camera_key(scene: Scene) -> tuple | None:
-    leaves = jax.tree.leaves((scene.projection, scene.modelview))
+    """What the geometry stage reads of ``scene`` (the geometry, the camera, the viewport
+    and the switches that change normals or sampling), hashable; None where any of it
+    is traced. A mesh's file is in its tree's static part, a sphere's radius a leaf."""
+    leaves = jax.tree.leaves((scene.geometry, scene.projection, scene.modelview))
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
         return None
     values = tuple(np.asarray(x).tobytes() for x in leaves)
     return (
-        scene.geometry,
+        jax.tree.structure(scene.geometry),
         scene.viewport,
         type(scene.projection),
         values,

@@ -16,8 +16,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 # One persistent compilation cache for the session and the commands it runs (the same
 # programs compile once, not once per process); a fresh folder per session, so that a
-# run's times do not depend on an earlier run. The experiments' runs measure compile
-# times and go without it (tests/experiment_runs.py).
+# run's times do not depend on an earlier run. The experiments' quick runs use it too
+# (tests/experiment_runs.py).
 # Under pytest-xdist the workers inherit the controller's environment and share its
 # folder; the process that made it removes it.
 if os.environ.get("PYTEST_XDIST_WORKER") and os.environ.get("DIFFSHADE_TEST_CACHE"):
@@ -80,10 +80,11 @@ def _fresh_traces_under_mutmut():
     earlier test traced, so mutmut would not learn that it calls them. Mutants themselves
     run in fresh processes (pyproject.toml, [tool.mutmut])."""
     if os.environ.get("MUTANT_UNDER_TEST") in ("stats", "fail"):
-        from diffshade import _render
+        from diffshade import _fit, _render
 
         jax.clear_caches()
         _render._MESH_CACHE.clear()
+        _fit._COVERED.clear()
     yield
 
 

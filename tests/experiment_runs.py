@@ -26,10 +26,10 @@ class Started:
         # The script sets diffshade's own XLA flags. JAX_DISABLE_MOST_OPTIMIZATIONS goes
         # along (tests/conftest.py): without XLA's optimizations the quick runs of
         # model_selection, identifiability and speed_vs_accuracy took 20-23% less CPU,
-        # stability's the same.
+        # stability's the same. So does the session's compilation cache: the runs share
+        # programs with each other and with the tests (their CPU 120 s -> 105 s in the
+        # whole suite; the tests check their findings, not their compile times).
         env.pop("XLA_FLAGS", None)
-        for name in ("JAX_COMPILATION_CACHE_DIR", "DIFFSHADE_CACHE"):
-            env.pop(name, None)  # it measures compile times: no shared cache
         command = [sys.executable, str(EXPERIMENTS / script), *(["--quick"] if quick else [])]
         self.script, self.out = script, out
         self.process = subprocess.Popen(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -287,6 +288,35 @@ def test_other_optimistix_solvers_work(solver, target):
     assert rel_error(r) < bound.get(type(solver).__name__, 1e-6)
 
 
+def test_fits_from_one_camera_share_the_covered_pixels(monkeypatch, target):
+    """A second fit from the same camera takes the covered pixels' fragments and
+    neighbours from the cache (and fits the same); another radius or modelview is
+    another entry, with its own pixels."""
+    monkeypatch.setattr(_fit, "_COVERED", {})
+    first = ds.fit((lecture(), target), "material.diffuse")
+    (key,) = _fit._COVERED
+    frags, nb = _fit._COVERED[key]
+    dark = eqx.tree_at(lambda s: s.material.diffuse, lecture(), jnp.asarray([0.3, 0.3, 0.3, 1]))
+    darker = np.asarray(ds.render(dark))
+    again = ds.fit((lecture(), darker), "material.diffuse")
+    assert list(_fit._COVERED) == [key] and _fit._COVERED[key][0] is frags
+    np.testing.assert_allclose(first.values, 0.5, rtol=1e-9)
+    np.testing.assert_allclose(again.values, 0.3, rtol=1e-9)
+    smaller, _ = _fit.covered(lecture(geometry=ds.Sphere(0.8)))
+    half = np.diag([0.5, 0.5, 0.5, 1.0])
+    moved, _ = _fit.covered(
+        eqx.tree_at(lambda s: s.modelview, lecture(), half @ lecture().modelview)
+    )
+    assert len(_fit._COVERED) == 3
+    # The disc's pixels under glOrtho(-1.5, 1.5): centres within radius 1, 0.8 and 0.5.
+    x = -1.5 + 3 * (np.arange(80) + 0.5) / 80
+    r2 = x[:, None] ** 2 + x[None, :] ** 2
+    assert [f.size for f in (frags, smaller, moved)] == [
+        int(np.sum(r2 <= r * r)) for r in (1, 0.8, 0.5)
+    ]
+    np.testing.assert_array_equal(np.asarray(nb), _fit.view_neighbours(lecture(), frags))
+
+
 def test_residual_gradients_in_unconstrained_space(target):
     """check_grads of the residual function (plain and separable) with respect to the
     unconstrained parameters, forward and reverse mode, float64."""
@@ -294,7 +324,7 @@ def test_residual_gradients_in_unconstrained_space(target):
     view, _ = _fit._prepare_view(0, ds.View(lecture(), target), jnp.float64, True, False)
     plain = _fit._Problem(views=(view,), params=params, linear=())
     sep = _fit._Problem(views=(view,), params=params, linear=(0, 1))
-    u = _fit._unconstrained(params, jnp.asarray(TRUTH * np.array(STARTS[2])))
+    u = _problem._unconstrained(params, jnp.asarray(TRUTH * np.array(STARTS[2])))
     check_grads(
         lambda x: _problem._plain_residuals(x, plain),
         (u,),
