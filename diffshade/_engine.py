@@ -239,6 +239,7 @@ def _run_solver(
     if isinstance(solver, BoundedLevenbergMarquardt):
         uncounted = 1
         options = {"lower": lower, **({} if budget is None else {"budget": budget})}
+        options["materialize"] = stored
         sol = optx.least_squares(
             fn if aux is None else aux,
             solver,

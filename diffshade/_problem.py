@@ -14,6 +14,7 @@ from typing import Any, NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._geometry import Footprints, Fragments, MeshFragments
 from ._params import Param, inject, lower_bound, split, to_natural, to_unconstrained
@@ -107,9 +108,38 @@ def _plain_residuals(u: jax.Array, problem: _Problem) -> jax.Array:
 
 
 def jacobian(theta: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:
-    """Residuals and their Jacobian in natural parameters, at the optimum."""
-    J, r = jax.jacfwd(lambda t: (_residuals(t, problem),) * 2, has_aux=True)(theta)
-    return r, J
+    """Residuals and their Jacobian in natural parameters, at the optimum.
+
+    In an RGB scene each of a color's red, green and blue changes only its own channel
+    (OpenGL lights every channel apart), so one tangent, all three components at once,
+    gives the color's three columns, each kept on its own channel's rows: for diffuse,
+    specular and shininess free, 3 tangents instead of 7 (the report's Jacobian at
+    128x128 in about half the time)."""
+    channels = problem.views[0].target.shape[-1]
+    directions, columns = [], []  # the tangents; per column, its tangent and channel
+    k = 0
+    for q in problem.params:
+        if q.kind == "color" and q.size == channels == 3:
+            directions.append(range(k, k + 3))
+            columns += [(len(directions) - 1, c) for c in range(3)]
+        else:
+            for j in range(k, k + q.size):
+                directions.append(range(j, j + 1))
+                columns.append((len(directions) - 1, -1))  # every channel
+        k += q.size
+    E = np.zeros((len(directions), k))
+    for d, at in enumerate(directions):
+        E[d, list(at)] = 1.0
+    r, T = jax.vmap(
+        lambda e: jax.jvp(lambda t: _residuals(t, problem), (theta,), (e,)), out_axes=(None, 1)
+    )(jnp.asarray(E, theta.dtype))
+    # A residual's channel is its index modulo the channels: every view's residuals are
+    # its (n, C) samples in row-major order.
+    channel = jnp.arange(r.shape[0]) % channels
+    tangent = np.array([d for d, _ in columns])
+    own = np.array([c for _, c in columns])
+    keep = (own < 0) | (channel[:, None] == own)
+    return r, jnp.where(keep, T[:, tangent], 0.0)
 
 
 def _sum_of_squares(r: jax.Array) -> jax.Array:

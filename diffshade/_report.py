@@ -28,6 +28,7 @@ from ._scene import Scene
 from ._status import status_name
 from ._verdict import moran_from_sums, moran_sums, verdict
 from ._verdict import sentence as verdict_sentence
+from ._xla import materialized
 
 
 @dataclasses.dataclass
@@ -157,7 +158,10 @@ class Summary(NamedTuple):
 
 def summarize(theta: jax.Array, problem: _Problem) -> Summary:
     """The :class:`Summary` of ``problem`` at ``theta`` (traceable)."""
-    r, J = jacobian(theta, problem)
+    # Computed once, read by the checks, the QR and Moran's gathers (``materialized``:
+    # at 128x128 the summary in 1.9 ms instead of 2.4 to 3.0); the weights are never
+    # negative (checked when the view is made), so the flag is true.
+    r, J = materialized(jacobian(theta, problem), jnp.all(problem.views[0].sqrt_w >= 0))
     used = jnp.concatenate([(v.sqrt_w > 0).reshape(-1) for v in problem.views])
     rows_finite = jnp.isfinite(r) & jnp.all(jnp.isfinite(J), axis=1)
     finite = jnp.all(rows_finite | ~used) & jnp.all(jnp.isfinite(theta))

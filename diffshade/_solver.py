@@ -4,7 +4,9 @@
 ``optx.least_squares``; bounds go in ``options={"lower": ...}``, a pytree like ``y``
 with ``-inf`` where a parameter is unbounded; ``options={"budget": n}``, a traced
 integer, stops it after ``n`` steps with ``max_steps_reached``, as ``max_steps`` would
-but without a program per value). Each step:
+but without a program per value; ``options={"materialize": True}`` computes each step's
+residuals and Jacobian into memory once, for XLA's CPU fusion not to recompute them in
+each of their consumers: it pays for one or two unknowns). Each step:
 
 1. forms the Jacobian ``J`` of the residuals once (forward mode, one column per
    unknown), then only what the step needs from it: ``H = J^T J`` and ``g = J^T r``
@@ -44,6 +46,8 @@ import jax.numpy as jnp
 import optimistix as optx
 from jax.flatten_util import ravel_pytree
 
+from ._xla import materialized
+
 
 class _State(eqx.Module):
     y: jax.Array  # flat, last accepted
@@ -59,7 +63,7 @@ class _State(eqx.Module):
     aux: Any
 
 
-def _linearize(fn: Callable, y: jax.Array, unravel: Callable, args: Any):
+def _linearize(fn: Callable, y: jax.Array, unravel: Callable, args: Any, flag: Any = None):
     """Residuals (flat), J^T J, J^T r and aux at flat ``y``: one primal pass and one
     tangent per unknown (``jacfwd``), reduced at once."""
 
@@ -69,6 +73,8 @@ def _linearize(fn: Callable, y: jax.Array, unravel: Callable, args: Any):
         return r, (r, aux)
 
     J, (r, aux) = jax.jacfwd(flat, has_aux=True)(y)
+    if flag is not None:
+        J, r = materialized((J, r), flag)
     # Checked elementwise: checking only the small H and g lets XLA fuse the Jacobian
     # into its products (the plain step's program compiles in 0.32 s instead of 0.37 s)
     # but ran the 1000-item batch's solve 6% slower (bench_batch, alternating runs).
@@ -141,7 +147,13 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         lower = _lower(options, y, state.y)
         s = state.step
         y_t = state.y + s
-        r_t, H_t, g_t, aux_t, finite = _linearize(fn, y_t, unravel, args)
+        # With ``materialize`` the residuals and their Jacobian are computed once per step
+        # into memory (``_xla.materialized``; the step count is never below -1): the
+        # separable solve, whose one or two tangents each consumer would otherwise
+        # recompute (a 128x128 solve in 3.5-3.8 ms instead of 4.0-4.5). The plain solve's
+        # seven tangents are better left to fuse (5.6-7.2 ms against 8.1-8.6).
+        flag = state.count >= -1 if (options or {}).get("materialize") else None
+        r_t, H_t, g_t, aux_t, finite = _linearize(fn, y_t, unravel, args, flag)
         cost = 0.5 * jnp.sum(state.r**2)
         cost_t = 0.5 * jnp.sum(r_t**2)
         predicted = -(state.g @ s + 0.5 * s @ (state.H @ s))

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import warnings
+from typing import Any
 
 CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=-reduce",)
 
@@ -39,3 +40,23 @@ def set_cpu_flags(warn: bool = True) -> bool:
     extra = [f for f in CPU_FLAGS if f.split("=")[0] not in names]
     os.environ["XLA_FLAGS"] = " ".join([current, *extra]).strip()
     return True
+
+
+def materialized(tree: Any, flag: Any) -> Any:
+    """``tree`` computed once into memory, for its consumers to read.
+
+    XLA's CPU fusion copies a producer that it counts as cheap into each of its
+    consumers: the residuals and their tangents (the whole lighting equation per
+    sample) are then computed again in every finiteness check, mask, product and
+    neighbour gather that reads them. A conditional's operands are computed into
+    buffers, so passing ``tree`` through one stops that. ``flag`` is a traced boolean,
+    true wherever ``tree`` is used as it is: XLA removes a conditional on a constant,
+    and one whose branches are the same, so the other branch (taken where ``flag`` is
+    false) gives ``tree`` with NaN in place of its values.
+    """
+    import jax  # noqa: PLC0415
+    import jax.numpy as jnp  # noqa: PLC0415
+
+    return jax.lax.cond(
+        flag, lambda t: t, lambda t: jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), t), tree
+    )

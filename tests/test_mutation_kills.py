@@ -1091,3 +1091,34 @@ def test_summarize_in_float32():
     for p in (one, _fit._Problem(views=(*big.views, *one.views), params=big.params, linear=())):
         s = _report._summarize(theta, p)
         assert s.R.dtype == s.moran.dtype == s.rss.dtype == jnp.float32
+
+
+def test_report_jacobian_is_jacfwd_for_every_kind_of_parameter():
+    """The report's Jacobian (``_problem.jacobian``: one tangent per RGB color, split by
+    channel) equals ``jax.jacfwd`` of the residuals, column by column, with material
+    and light colors, the global ambient, shininess, an attenuation and a light's
+    position free, over two views (one with 2x2 footprints), float64."""
+    from diffshade import _fit, _params, _problem
+
+    free = (
+        "material.ambient,material.diffuse,material.specular,material.emission,"
+        "material.shininess,light_model.ambient,lights[0].diffuse,lights[1].specular,"
+        "lights[1].linear_attenuation,lights[1].position"
+    )
+    one = _two_lights(ds.Viewport(7, 6))
+    two = _two_lights(ds.Viewport(5, 5), samples_per_pixel=4)
+    params = _params.resolve(one, free)
+    views = tuple(
+        _fit._prepare_view(k, ds.View(s, np.asarray(ds.render(s)) * 0.9), jnp.float64, True, False)[
+            0
+        ]
+        for k, s in enumerate((one, two))
+    )
+    problem = _fit._Problem(views=views, params=params, linear=())
+    theta = jnp.asarray(_params.initial(one, params)) * 1.1
+    r, J = _problem.jacobian(theta, problem)
+    want = jax.jacfwd(lambda t: _problem._residuals(t, problem))(theta)
+    assert J.shape == want.shape == (r.shape[0], theta.shape[0])
+    assert np.abs(np.asarray(want)).sum(axis=0).min() > 0  # every column has an effect
+    np.testing.assert_allclose(np.asarray(J), np.asarray(want), rtol=1e-13, atol=1e-15)
+    np.testing.assert_array_equal(np.asarray(r), np.asarray(_problem._residuals(theta, problem)))
