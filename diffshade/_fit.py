@@ -314,15 +314,25 @@ def view_neighbours(scene: Scene, frags: Any) -> jax.Array:
     return jnp.asarray(neighbours(frags.pixels, vp.height, vp.width))
 
 
+def _on_8bit_levels(image: np.ndarray) -> bool:
+    """Whether every value is finite and a multiple of 1/255 (``np.allclose`` with
+    ``atol=1e-6``): checked on a strided sample of about a thousand values first, where
+    a float render fails at once, then on all."""
+    flat = image.reshape(-1)
+    for part in (flat[:: max(1, flat.size // 1024)], flat):
+        levels = part * 255
+        steps = np.round(levels)
+        if not (
+            np.all(np.isfinite(levels))
+            and np.all(np.abs(levels - steps) <= 1e-6 + 1e-5 * np.abs(steps))
+        ):
+            return False
+    return True
+
+
 def _quantum(image: np.ndarray, is_8bit: bool, original: Any) -> float:
     """The target's quantization noise (standard deviation of a uniform rounding error)."""
-    levels = image * 255
-    if is_8bit or (
-        image.size > 16
-        and np.all(np.isfinite(levels))
-        # np.allclose(levels, np.round(levels), atol=1e-6) in one pass
-        and np.all(np.abs(levels - np.round(levels)) <= 1e-6 + 1e-5 * np.abs(np.round(levels)))
-    ):
+    if is_8bit or (image.size > 16 and _on_8bit_levels(image)):
         return 1 / 255 / math.sqrt(12)
     eps = (
         np.finfo(np.asarray(original).dtype).eps

@@ -15,6 +15,7 @@ parameters that it multiplies have an effect at the start.
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from collections.abc import Callable, Sequence
@@ -253,9 +254,8 @@ def inject_values(scene: Scene, params: Sequence[Param], natural: Any, dtype: An
     ``eqx.tree_at`` per parameter (the same scene, in a fraction of the time)."""
     scene = scene if dtype is None else cast(scene, dtype)
     natural = np.asarray(natural)
-    paths, treedef = jax.tree_util.tree_flatten_with_path(scene)
-    leaves = [leaf for _, leaf in paths]
-    where = {jax.tree_util.keystr(path).lstrip("."): i for i, (path, _) in enumerate(paths)}
+    leaves, treedef = jax.tree_util.tree_flatten(scene)
+    where = _leaf_index(treedef)
     at = [where[p.name] for p in params]
     host = [
         _with_numbers(p, np.asarray(leaves[i]), value, np)
@@ -264,6 +264,16 @@ def inject_values(scene: Scene, params: Sequence[Param], natural: Any, dtype: An
     for i, leaf in zip(at, jax.device_put(host), strict=True):  # one transfer for all
         leaves[i] = leaf
     return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+@functools.lru_cache(maxsize=64)
+def _leaf_index(treedef: Any) -> dict[str, int]:
+    """Each leaf's name (``material.diffuse``, ``lights[0].position``) and its place
+    among the leaves of a scene of this structure."""
+    paths = jax.tree_util.tree_flatten_with_path(
+        jax.tree_util.tree_unflatten(treedef, [0] * treedef.num_leaves)
+    )[0]
+    return {jax.tree_util.keystr(path).lstrip("."): i for i, (path, _) in enumerate(paths)}
 
 
 def initial(scene: Scene, params: Sequence[Param]) -> np.ndarray:

@@ -107,16 +107,25 @@ def _plain_residuals(u: jax.Array, problem: _Problem) -> jax.Array:
     return _residuals(_natural(problem.params, u, problem.log), problem, reduced=True)
 
 
-def jacobian(theta: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:
-    """Residuals and their Jacobian in natural parameters, at the optimum.
+class Tangents(NamedTuple):
+    """The residuals ``r`` ``(n,)`` at a point and their tangents ``T`` ``(n, d)``;
+    ``columns[k]`` says which tangent and channel the Jacobian's column ``k`` is
+    (channel -1: every channel): see :func:`tangents`."""
 
-    In an RGB scene each of a color's red, green and blue changes only its own channel
-    (OpenGL lights every channel apart), so one tangent, all three components at once,
-    gives the color's three columns, each kept on its own channel's rows: for diffuse,
-    specular and shininess free, 3 tangents instead of 7 (the report's Jacobian at
-    128x128 in about half the time)."""
+    r: jax.Array
+    T: jax.Array
+    columns: tuple[tuple[int, int], ...]
+    channels: int
+
+
+def tangents(theta: jax.Array, problem: _Problem) -> Tangents:
+    """The residuals at ``theta`` (natural parameters) and the fewest tangents that
+    give their Jacobian. In an RGB scene each of a color's red, green and blue changes
+    only its own channel (OpenGL lights every channel apart), so one tangent, all three
+    components at once, gives the color's three columns, each on its own channel's
+    rows: for diffuse, specular and shininess free, 3 tangents instead of 7."""
     channels = problem.views[0].target.shape[-1]
-    directions, columns = [], []  # the tangents; per column, its tangent and channel
+    directions, columns = [], []
     k = 0
     for q in problem.params:
         if q.kind == "color" and q.size == channels == 3:
@@ -125,7 +134,7 @@ def jacobian(theta: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]
         else:
             for j in range(k, k + q.size):
                 directions.append(range(j, j + 1))
-                columns.append((len(directions) - 1, -1))  # every channel
+                columns.append((len(directions) - 1, -1))
         k += q.size
     E = np.zeros((len(directions), k))
     for d, at in enumerate(directions):
@@ -133,13 +142,44 @@ def jacobian(theta: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]
     r, T = jax.vmap(
         lambda e: jax.jvp(lambda t: _residuals(t, problem), (theta,), (e,)), out_axes=(None, 1)
     )(jnp.asarray(E, theta.dtype))
+    return Tangents(r, T, tuple(columns), channels)
+
+
+def _rows_channel(n: int, channels: int) -> jax.Array:
     # A residual's channel is its index modulo the channels: every view's residuals are
     # its (n, C) samples in row-major order.
-    channel = jnp.arange(r.shape[0]) % channels
-    tangent = np.array([d for d, _ in columns])
-    own = np.array([c for _, c in columns])
-    keep = (own < 0) | (channel[:, None] == own)
-    return r, jnp.where(keep, T[:, tangent], 0.0)
+    return jnp.arange(n) % channels
+
+
+def jacobian(theta: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:
+    """Residuals and their Jacobian ``(n, p)`` in natural parameters (from
+    :func:`tangents`)."""
+    t = tangents(theta, problem)
+    tangent = np.array([d for d, _ in t.columns])
+    own = np.array([c for _, c in t.columns])
+    keep = (own < 0) | (_rows_channel(t.r.shape[0], t.channels)[:, None] == own)
+    return t.r, jnp.where(keep, t.T[:, tangent], 0.0)
+
+
+def triangular_factor(T: jax.Array, columns: Sequence[tuple[int, int]], channels: int) -> jax.Array:
+    """The ``(p, p)`` triangular factor R of the Jacobian's QR (``R^T R = J^T J``, the
+    same singular values and right singular vectors), from the tangents ``T`` without
+    forming the Jacobian: the rows of one channel see only the tangents, so a QR per
+    channel of its rows' tangents (``(n / C, d)`` each, a fifth of the work at 128x128
+    RGB), each factor's columns put in the parameters' places, and a QR of those
+    stacked factors (orthogonal transformations only, as stable as one QR of J)."""
+    d = T.shape[1]
+    per = T.reshape(-1, channels, d)
+    if per.shape[0] < d:  # fewer rows than tangents: zero rows keep the factors square
+        per = jnp.concatenate([per, jnp.zeros((d - per.shape[0], channels, d), T.dtype)])
+    blocks = jnp.linalg.qr(jnp.swapaxes(per, 0, 1), mode="r")  # (C, d, d)
+    p = len(columns)
+    place = np.zeros((channels, d, p))  # tangent j of channel c -> its column
+    for col, (j, c) in enumerate(columns):
+        for ch in range(channels) if c < 0 else (c,):
+            place[ch, j, col] = 1.0
+    stacked = jnp.einsum("cij,cjk->cik", blocks, jnp.asarray(place, T.dtype)).reshape(-1, p)
+    return jnp.linalg.qr(stacked, mode="r")
 
 
 def _sum_of_squares(r: jax.Array) -> jax.Array:

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._params import Param, inject_values, lower_bound, split
-from ._problem import View, _Problem, jacobian
+from ._problem import View, _Problem, tangents, triangular_factor
 from ._scene import Scene
 from ._status import status_name
 from ._verdict import moran_from_sums, moran_sums, verdict
@@ -158,20 +158,20 @@ class Summary(NamedTuple):
 
 def summarize(theta: jax.Array, problem: _Problem) -> Summary:
     """The :class:`Summary` of ``problem`` at ``theta`` (traceable)."""
-    # Computed once, read by the checks, the QR and Moran's gathers (``materialized``:
-    # at 128x128 the summary in 1.9 ms instead of 2.4 to 3.0); the weights are never
-    # negative (checked when the view is made), so the flag is true.
-    r, J = materialized(jacobian(theta, problem), jnp.all(problem.views[0].sqrt_w >= 0))
+    # The residuals and their tangents (``_problem.tangents``: the Jacobian's columns
+    # without forming it), computed once and read by the checks, the QR and Moran's
+    # gathers (``materialized``; the weights are never negative, checked when the view
+    # is made, so the flag is true): at 128x128 the summary in 1.2-1.4 ms instead of
+    # 2.4-3.0 with the Jacobian formed and fused into each of its consumers.
+    t = tangents(theta, problem)
+    r, T = materialized((t.r, t.T), jnp.all(problem.views[0].sqrt_w >= 0))
     used = jnp.concatenate([(v.sqrt_w > 0).reshape(-1) for v in problem.views])
-    rows_finite = jnp.isfinite(r) & jnp.all(jnp.isfinite(J), axis=1)
+    # A row of J holds tangents of its own channel only, so it is finite where they are.
+    rows_finite = jnp.isfinite(r) & jnp.all(jnp.isfinite(T), axis=1)
     finite = jnp.all(rows_finite | ~used) & jnp.all(jnp.isfinite(theta))
     ok = used & rows_finite
     r = jnp.where(ok, r, 0)
-    J = jnp.where(ok[:, None], J, 0)
-    n_rows, p = J.shape
-    if n_rows < p:
-        J = jnp.concatenate([J, jnp.zeros((p - n_rows, p), J.dtype)])
-    R = jnp.linalg.qr(J, mode="r")
+    R = triangular_factor(jnp.where(ok[:, None], T, 0), t.columns, t.channels)
     count = jnp.sum(ok)
     mean = jnp.sum(r) / jnp.maximum(count, 1)
     sums = jnp.zeros(5, r.dtype)
@@ -410,7 +410,7 @@ def report(
             )
         th = theta[i]
         fitted = [
-            inject_values(v.scene, params, th, jnp.asarray(th).dtype)
+            inject_values(v.scene, params, th, jax.dtypes.canonicalize_dtype(th.dtype))
             for v in (views if scenes else [])
         ]
         results.append(

@@ -77,21 +77,23 @@ def bench_diffshade(ds, target, size, repeat):
         ("diffshade plain solve", {"separable": False}),
     ):
         first = ds.fit((start, target), FREE, **kw)
-        r = None
-
-        def run(kw=kw):
-            nonlocal r
+        ds.fit((start, target), FREE, **kw)  # warm-up
+        # Each call's wall time and its solve's (``FitResult.seconds``), from the same
+        # calls: the call's ratio to its solve does not depend on the machine's speed
+        # changing between two loops. Medians over ``2 * repeat`` calls.
+        walls, secs = [], []
+        for _ in range(2 * repeat):
+            t = time.perf_counter()
             r = ds.fit((start, target), FREE, **kw)
-
-        wall = median_time(run, repeat)
+            walls.append(time.perf_counter() - t)
+            secs.append(r.seconds)
         err = float(np.max(np.abs(r.values / TRUTH - 1)))
-        # `seconds` of one call is noisy: the median over repeated calls.
-        secs = [ds.fit((start, target), FREE, **kw).seconds for _ in range(repeat)]
         out[label] = {
             "seconds": float(np.median(secs)),
             "solve_seconds_first": first.seconds,
             "compile_seconds": first.compile_seconds,
-            "call_seconds": wall,
+            "call_seconds": float(np.median(walls)),
+            "call_over_solve": float(np.median(np.array(walls) / np.array(secs))),
             "steps": r.steps,
             "error": err,
             "method": r.method,
@@ -482,6 +484,11 @@ def main() -> None:
     for label, r in results.items():
         ratio = r["seconds"] / default["seconds"]
         extra = f", compile {r['compile_seconds']:.2f} s" if "compile_seconds" in r else ""
+        if "call_over_solve" in r:
+            extra += (
+                f"; the whole call {1e3 * r['call_seconds']:.2f} ms, "
+                f"{r['call_over_solve']:.2f}x its solve"
+            )
         note = ""
         if "reached_1e-6" in r and not r["reached_1e-6"]:
             note = f" (did not reach 1e-6 in 5000 steps; best {r['best_error']:.1e})"

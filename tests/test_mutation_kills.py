@@ -928,6 +928,30 @@ def test_rounding_floor():
     assert _report.rounding_floor([img, img32], 0.0, np.float64, 1e-9) == approx(4 * k * e32)
 
 
+def test_quantum_of_a_target():
+    """The targets' quantization: 8-bit steps for uint8 and for floats on the 8-bit
+    levels (to 1e-6 of a step), else the float type's rounding at the largest value."""
+    from diffshade import _fit
+
+    step = 1 / 255 / math.sqrt(12)
+    rng = np.random.default_rng(0)
+    levels = rng.integers(0, 256, size=(40, 30, 3)) / 255.0
+    assert _fit._quantum(levels, False, levels) == step
+    assert _fit._quantum(levels.astype(np.uint8), True, levels.astype(np.uint8)) == step
+    assert _fit._quantum(levels + 2e-7 / 255, False, levels) == step  # within 1e-6 of a step
+    off = levels.copy()
+    off[17, 11, 1] += 0.3 / 255  # one value between levels, off the strided sample
+    eps = np.finfo(np.float64).eps / math.sqrt(12)
+    assert _fit._quantum(off, False, off) == pytest.approx(eps * max(1.0, off.max()), rel=1e-12)
+    f32 = off.astype(np.float32)
+    e32 = np.finfo(np.float32).eps / math.sqrt(12)
+    assert _fit._quantum(off * 3, False, f32) == pytest.approx(e32 * 3 * off.max(), rel=1e-12)
+    bad = levels.copy()
+    bad[0, 0, 0] = np.nan  # not finite: not on the levels; the finite values count
+    assert _fit._quantum(bad, False, bad) == pytest.approx(eps, rel=1e-12)
+    assert _fit._quantum(levels[:2, :2, :3], False, levels) == pytest.approx(eps)  # 12 values
+
+
 def test_at_bound():
     params = (
         Param("material.diffuse", 3, "color"),
@@ -1122,3 +1146,21 @@ def test_report_jacobian_is_jacfwd_for_every_kind_of_parameter():
     assert np.abs(np.asarray(want)).sum(axis=0).min() > 0  # every column has an effect
     np.testing.assert_allclose(np.asarray(J), np.asarray(want), rtol=1e-13, atol=1e-15)
     np.testing.assert_array_equal(np.asarray(r), np.asarray(_problem._residuals(theta, problem)))
+    # The report's triangular factor from the tangents, one QR per channel: R^T R = J^T J
+    # and J's singular values; also with fewer pixels per channel than tangents (3x3).
+    small = _two_lights(ds.Viewport(3, 3))
+    tiny = _fit._prepare_view(
+        0, ds.View(small, np.asarray(ds.render(small))), jnp.float64, True, False
+    )
+    for prob in (problem, _fit._Problem(views=(tiny[0],), params=params, linear=())):
+        t = _problem.tangents(theta, prob)
+        J = np.asarray(jax.jacfwd(lambda u, prob=prob: _problem._residuals(u, prob))(theta))
+        R = np.asarray(_problem.triangular_factor(t.T, t.columns, t.channels))
+        assert R.shape == (J.shape[1],) * 2 and np.all(np.tril(R, -1) == 0)
+        scale = np.abs(J.T @ J).max()
+        np.testing.assert_allclose(R.T @ R, J.T @ J, rtol=0, atol=1e-13 * scale)
+        s_J = np.linalg.svd(J, compute_uv=False)  # fewer rows than columns: fewer values
+        s_R = np.linalg.svd(R, compute_uv=False)
+        np.testing.assert_allclose(s_R[: s_J.size], s_J, rtol=0, atol=1e-12 * s_J[0])
+        assert np.all(s_R[s_J.size :] <= 1e-12 * s_J[0])
+    assert t.T.shape[0] // 3 < t.T.shape[1]  # the 3x3 view: fewer rows than tangents
