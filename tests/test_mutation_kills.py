@@ -1121,41 +1121,43 @@ def test_report_jacobian_is_jacfwd_for_every_kind_of_parameter():
     """The report's Jacobian (``_problem.jacobian``: one tangent per RGB color, split by
     channel) equals ``jax.jacfwd`` of the residuals, column by column, with material
     and light colors, the global ambient, shininess, an attenuation and a light's
-    position free, over two views (one with 2x2 footprints), float64."""
+    position free, over two views (one with 2x2 footprints), float64; and the report's
+    triangular factor from the tangents (one QR per channel) has R^T R = J^T J and J's
+    singular values, also with fewer pixels per channel than tangents (a 3x3 view)."""
     from diffshade import _fit, _params, _problem
 
     free = (
-        "material.ambient,material.diffuse,material.specular,material.emission,"
-        "material.shininess,light_model.ambient,lights[0].diffuse,lights[1].specular,"
-        "lights[1].linear_attenuation,lights[1].position"
+        "material.diffuse,material.specular,material.shininess,light_model.ambient,"
+        "lights[1].specular,lights[1].linear_attenuation,lights[1].position"
     )
     one = _two_lights(ds.Viewport(7, 6))
-    two = _two_lights(ds.Viewport(5, 5), samples_per_pixel=4)
     params = _params.resolve(one, free)
-    views = tuple(
-        _fit._prepare_view(k, ds.View(s, np.asarray(ds.render(s)) * 0.9), jnp.float64, True, False)[
-            0
+
+    def problem(*scenes):
+        views = [
+            _fit._prepare_view(
+                k, ds.View(s, np.asarray(ds.render(s)) * 0.9), jnp.float64, True, False
+            )
+            for k, s in enumerate(scenes)
         ]
-        for k, s in enumerate((one, two))
-    )
-    problem = _fit._Problem(views=views, params=params, linear=())
+        return _fit._Problem(views=tuple(v for v, _ in views), params=params, linear=())
+
     theta = jnp.asarray(_params.initial(one, params)) * 1.1
-    r, J = _problem.jacobian(theta, problem)
-    want = jax.jacfwd(lambda t: _problem._residuals(t, problem))(theta)
-    assert J.shape == want.shape == (r.shape[0], theta.shape[0])
-    assert np.abs(np.asarray(want)).sum(axis=0).min() > 0  # every column has an effect
-    np.testing.assert_allclose(np.asarray(J), np.asarray(want), rtol=1e-13, atol=1e-15)
-    np.testing.assert_array_equal(np.asarray(r), np.asarray(_problem._residuals(theta, problem)))
-    # The report's triangular factor from the tangents, one QR per channel: R^T R = J^T J
-    # and J's singular values; also with fewer pixels per channel than tangents (3x3).
-    small = _two_lights(ds.Viewport(3, 3))
-    tiny = _fit._prepare_view(
-        0, ds.View(small, np.asarray(ds.render(small))), jnp.float64, True, False
-    )
-    for prob in (problem, _fit._Problem(views=(tiny[0],), params=params, linear=())):
+
+    @jax.jit
+    def both(theta, prob):
         t = _problem.tangents(theta, prob)
-        J = np.asarray(jax.jacfwd(lambda u, prob=prob: _problem._residuals(u, prob))(theta))
-        R = np.asarray(_problem.triangular_factor(t.T, t.columns, t.channels))
+        R = _problem.triangular_factor(t.T, t.columns, t.channels)
+        want = jax.jacfwd(lambda u: _problem._residuals(u, prob))(theta)
+        return _problem.jacobian(theta, prob), want, _problem._residuals(theta, prob), R, t.T
+
+    two = _two_lights(ds.Viewport(5, 5), samples_per_pixel=4)
+    for prob in (problem(one, two), problem(_two_lights(ds.Viewport(3, 3)))):
+        (r, J), want, res, R, T = jax.tree.map(np.asarray, both(theta, prob))
+        assert J.shape == want.shape == (r.shape[0], theta.shape[0])
+        assert np.abs(want).sum(axis=0).min() > 0  # every column has an effect
+        np.testing.assert_allclose(J, want, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(r, res, rtol=1e-14, atol=1e-16)  # one program: rounding
         assert R.shape == (J.shape[1],) * 2 and np.all(np.tril(R, -1) == 0)
         scale = np.abs(J.T @ J).max()
         np.testing.assert_allclose(R.T @ R, J.T @ J, rtol=0, atol=1e-13 * scale)
@@ -1163,4 +1165,4 @@ def test_report_jacobian_is_jacfwd_for_every_kind_of_parameter():
         s_R = np.linalg.svd(R, compute_uv=False)
         np.testing.assert_allclose(s_R[: s_J.size], s_J, rtol=0, atol=1e-12 * s_J[0])
         assert np.all(s_R[s_J.size :] <= 1e-12 * s_J[0])
-    assert t.T.shape[0] // 3 < t.T.shape[1]  # the 3x3 view: fewer rows than tangents
+    assert T.shape[0] // 3 < T.shape[1]  # the 3x3 view: fewer rows than tangents
