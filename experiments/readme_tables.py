@@ -218,6 +218,16 @@ def bench_fit(d: dict[str, Any]) -> str:
         met = ", ".join(k for k, v in aims.items() if v)
         verdict = f"are met for {met} only"
 
+    default = r["diffshade default fit"]
+    call_text = ""
+    if "call_over_solve" in default:
+        call_text = (
+            f"A whole warm `ds.fit` call (the solve, the Jacobian at the optimum and the "
+            f"report) takes {default['call_seconds'] * 1e3:.1f} ms, "
+            f"{default['call_over_solve']:.2f}x its own solve (median over the calls; the "
+            "aim: at most 2x). "
+        )
+
     b = d["bounds"]
     full, diffuse = b["diffuse, specular, shininess"], b["diffuse only"]
     ends = "at once" if full["steps"] == 0 else f"after {full['steps']} steps"
@@ -249,7 +259,7 @@ def bench_fit(d: dict[str, Any]) -> str:
             "process that only imports JAX, equinox and optimistix and computes once "
             f"({cache['jax_alone_median_seconds']:.1f} s; the aim: at most +0.5 s; medians of "
             f"{cache['runs']}). The separable solve (colors in closed form, the solver only on "
-            f"the shininess) takes {half_text} the plain solve. The aims of the "
+            f"the shininess) takes {half_text} the plain solve. {call_text}The aims of the "
             "time-to-an-answer issue (20x scipy, 50x Adam, a first fit in under a second) "
             f"{verdict}."
         ),

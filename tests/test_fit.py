@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -325,8 +326,10 @@ def test_residual_gradients_in_unconstrained_space(target):
     plain = _fit._Problem(views=(view,), params=params, linear=())
     sep = _fit._Problem(views=(view,), params=params, linear=(0, 1))
     u = _problem._unconstrained(params, jnp.asarray(TRUTH * np.array(STARTS[2])))
+    # Compiled: check_grads's evaluations and derivatives each run as one program, not
+    # operation by operation (the test: 7.8 s -> 2.3 s).
     check_grads(
-        lambda x: _problem._plain_residuals(x, plain),
+        jax.jit(lambda x: _problem._plain_residuals(x, plain)),
         (u,),
         order=1,
         modes=("fwd", "rev"),
@@ -335,7 +338,7 @@ def test_residual_gradients_in_unconstrained_space(target):
         rtol=1e-5,
     )
     check_grads(
-        lambda x: _separable._separable(x, sep)[0],
+        jax.jit(lambda x: _separable._separable(x, sep)[0]),
         (u[6:],),
         order=1,
         modes=("fwd", "rev"),

@@ -249,6 +249,7 @@ def test_footprint_gradients_match_central_differences(kind):
         s = eqx.tree_at(lambda s: (s.material, s.lights, s.light_model), scene, (m, lights, lm))
         return ds.shade(s, frags).reshape(-1)
 
+    f = jax.jit(f)  # check_grads's evaluations and derivatives as programs, not op by op
     check_grads(f, (flat,), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5, eps=1e-6)
     assert float(jnp.abs(jax.jacfwd(f)(flat)).sum()) > 0
 

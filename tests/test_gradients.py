@@ -195,6 +195,7 @@ def test_image_gradients_away_from_kinks(kind):
     xs = random_params(rng, np.asarray(x0), scene, 8)
     fixed = [j for j, nm in enumerate(leaf_names(scene)) if "position" in nm or "spot_dir" in nm]
     xs[:, fixed] = np.asarray(x0)[fixed]  # keep the pixels' kink-free selection valid
+    f = jax.jit(f)  # check_grads's evaluations and derivatives as programs, not op by op
     for x in jnp.asarray(xs[:4]):
         check_grads(f, (x,), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5, eps=1e-6)
 

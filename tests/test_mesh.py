@@ -254,6 +254,7 @@ def test_mesh_gradients(shade_model):
         scene = eqx.tree_at(lambda t: (t.material, t.lights, t.light_model), s, (m, lights, lm))
         return ds.shade(scene, fr).reshape(-1, 3)[cov].reshape(-1)
 
+    f = jax.jit(f)  # check_grads's evaluations and derivatives as programs, not op by op
     rng = np.random.default_rng(3)
     for _ in range(2):
         x = x0 * jnp.asarray(rng.uniform(0.8, 1.2, x0.shape))
