@@ -207,7 +207,7 @@ def _rss_items(batch, arrays, theta):
 @eqx.filter_jit
 def _summarize_items(batch, arrays, theta):
     """Per item: the report's reductions at the optimum (``_report.summarize``)."""
-    return jax.vmap(lambda a, th: summarize(th, _item_problem(batch, a)))(arrays, theta)
+    return jax.vmap(lambda a, th: summarize(th, _item_problem(batch, a), False))(arrays, theta)
 
 
 START_RANGES = {

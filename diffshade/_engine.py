@@ -228,18 +228,20 @@ def _run_solver(
     stored: bool = False,
     budget: jax.Array | None = None,
     aux: Any = None,
+    materialize: bool = False,
 ):
     """Solve ``fn`` from ``y0``: bounds (``lower``) go to :class:`BoundedLevenbergMarquardt`
     (others solve bounded parameters as logarithms and get ``-inf`` here), and so does
     ``budget`` (a traced step limit below ``max_steps``; others take ``max_steps`` only).
     With ``aux`` (``fn``'s form that also returns an aux), the bounded solver also returns
-    the residuals and the aux at its result (others: None)."""
+    the residuals and the aux at its result (others: None); ``materialize`` goes to it
+    as its option of that name."""
     # The bounded solver's first step evaluates the start (see its ``init``): not counted.
     uncounted, at_result = 0, None
     if isinstance(solver, BoundedLevenbergMarquardt):
         uncounted = 1
         options = {"lower": lower, **({} if budget is None else {"budget": budget})}
-        options["materialize"] = stored
+        options["materialize"] = materialize
         sol = optx.least_squares(
             fn if aux is None else aux,
             solver,
@@ -271,12 +273,19 @@ def _run_solver(
 
 
 def separable_solve(
-    problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, budget: Any = None
+    problem: _Problem,
+    u0: jax.Array,
+    solver: Any,
+    max_steps: int,
+    budget: Any = None,
+    materialize: bool = False,
 ):
     """The separable solve: the nonlinear parameters by ``solver``, the colors in closed
     form. Also says whether the closed form holds at the result (colors >= 0 and the
     clamp inactive on the pixels used: it assumes the unclamped, linear image), and
-    gives the sum of squares of the (clamped) residuals there."""
+    gives the sum of squares of the (clamped) residuals there. ``materialize``: the
+    default solver's ``materialize`` option (one item; a vmapped batch turns the
+    conditional into a select, which only costs)."""
     nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
     parts = split(problem.params, u0)
     un0 = jnp.concatenate([parts[k] for k in nonlinear]) if nonlinear else u0[:0]
@@ -293,6 +302,7 @@ def separable_solve(
             stored=True,
             budget=budget,
             aux=_separable,  # the residuals, and the colors as the aux
+            materialize=materialize,
         )
     else:
         un, result, steps = un0, optx.RESULTS.successful, jnp.array(0)
@@ -321,7 +331,9 @@ def plain_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, b
 def _solve_separable(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
     """:func:`separable_solve` with its result as an integer code (made in the program,
     not by an eager promotion afterwards)."""
-    theta, result, steps, valid, rss = separable_solve(problem, u0, solver, max_steps)
+    theta, result, steps, valid, rss = separable_solve(
+        problem, u0, solver, max_steps, materialize=True
+    )
     return theta, status_code(result), steps, valid, rss
 
 

@@ -458,7 +458,8 @@ def fit(
     if separable == "auto" and all(v.reduced is not None for v in problem.views):
         use_separable = False  # per vertex (see the docstring)
     quantum = max(p[1] for p in prepared)
-    u0 = to_solved(params, initial(first, params)[None], problem.log)[0]  # as fit_batch
+    start = initial(first, params)
+    u0 = to_solved(params, start[None], problem.log)[0]  # as fit_batch
     floor = rounding_floor([v.image for v in views], quantum, dtype, _rtol(solver))
     with _precision(dtype), _CompileClock() as clock:
         t0 = time.perf_counter()
@@ -478,7 +479,7 @@ def fit(
         np.array([result]),
         np.array([int(steps)]),
         np.array([bool(fell_back)]),
-        initial(first, params)[None],
+        start[None],
         views=views,
         params=params,
         separable=use_separable,

@@ -156,15 +156,18 @@ class Summary(NamedTuple):
     moran: jax.Array
 
 
-def summarize(theta: jax.Array, problem: _Problem) -> Summary:
-    """The :class:`Summary` of ``problem`` at ``theta`` (traceable)."""
+def summarize(theta: jax.Array, problem: _Problem, materialize: bool = True) -> Summary:
+    """The :class:`Summary` of ``problem`` at ``theta`` (traceable). ``materialize``:
+    see below (off under ``vmap``, which turns the conditional into a select)."""
     # The residuals and their tangents (``_problem.tangents``: the Jacobian's columns
     # without forming it), computed once and read by the checks, the QR and Moran's
     # gathers (``materialized``; the weights are never negative, checked when the view
     # is made, so the flag is true): at 128x128 the summary in 1.2-1.4 ms instead of
     # 2.4-3.0 with the Jacobian formed and fused into each of its consumers.
     t = tangents(theta, problem)
-    r, T = materialized((t.r, t.T), jnp.all(problem.views[0].sqrt_w >= 0))
+    r, T = t.r, t.T
+    if materialize:
+        r, T = materialized((r, T), jnp.all(problem.views[0].sqrt_w >= 0))
     used = jnp.concatenate([(v.sqrt_w > 0).reshape(-1) for v in problem.views])
     # A row of J holds tangents of its own channel only, so it is finite where they are.
     rows_finite = jnp.isfinite(r) & jnp.all(jnp.isfinite(T), axis=1)
@@ -189,7 +192,7 @@ _summarize = eqx.filter_jit(summarize)
 
 
 def _target_eps(problem: _Problem) -> float:
-    return float(np.finfo(np.asarray(problem.views[0].target).dtype).eps)
+    return float(np.finfo(problem.views[0].target.dtype).eps)
 
 
 def uncertainty(
@@ -356,7 +359,10 @@ def report(
     rank = np.zeros(B, np.int64)
     cond = np.full(B, np.inf)
     # The items that hold the same numbers on their bounds share one batched SVD.
-    patterns, group_of = np.unique(inner, axis=0, return_inverse=True)
+    if B == 1:  # one item (ds.fit): one group, without np.unique's sort
+        patterns, group_of = inner, np.zeros(1, np.int64)
+    else:
+        patterns, group_of = np.unique(inner, axis=0, return_inverse=True)
     for g, keep in enumerate(patterns):
         idx = np.flatnonzero(group_of.reshape(-1) == g)
         cols = np.flatnonzero(keep)
