@@ -364,8 +364,8 @@ def bench_batch(d: dict[str, Any]) -> str:
         para(
             f"**Many fits** (`experiments/bench_batch.py --baseline {c}`: {items} fits of 64x64 "
             "mono spheres, 5 free parameters, float64). The comparison that counts is the one "
-            f"made in one run: this tree's one-device batch and that of commit {c} (the engine "
-            f"before the bounded one), alternating, {word(base['pairs'])} times each. Medians:"
+            f"made in one run: this tree's one-device batch and that of commit {c}, "
+            f"alternating, {word(base['pairs'])} times each. Medians:"
         ),
         table(["", "this tree", c, "ratio"], rows),
         para(f"{who} ({each}). {design}"),

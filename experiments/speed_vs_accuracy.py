@@ -442,6 +442,9 @@ SOLVER_COLORS = {
 }
 
 
+DEFAULT_KEYS = ("solver", "mode", "dtype", "geometry", "size")
+
+
 def plot(out: Path) -> Path:
     """Error against time, log-log, one panel per noise level, the Pareto front marked."""
     import matplotlib  # noqa: PLC0415
@@ -469,6 +472,20 @@ def plot(out: Path) -> Path:
                 linewidths=1.4,
                 alpha=0.8,
                 zorder=3,
+            )
+        # The default fit (ds.fit's defaults: LM, separable, float64) at the base size.
+        default = ("lm", "separable", "float64", "sphere", meta["size"])
+        for r in [r for r in pts if tuple(r[k] for k in DEFAULT_KEYS) == default][:1]:
+            ax.annotate(
+                f"default ds.fit\n({meta['size']}x{meta['size']}: {r['time_ms']:.1f} ms)",
+                (r["time_ms"], max(r["error"], floor)),
+                xytext=(30, 40 if noise == 0 else -60),
+                textcoords="offset points",
+                color="crimson",
+                fontsize=10,
+                fontweight="bold",
+                arrowprops={"arrowstyle": "->", "color": "crimson", "lw": 1.5},
+                zorder=7,
             )
         front = pareto(rows, noise)
         xs = [r["time_ms"] for r in front]
@@ -580,8 +597,9 @@ def _headlines(rows: list[dict], meta: dict) -> list[str]:
         out.append(text)
         out.append(
             f"- A whole ds.fit call takes {sep['call_ms']:.0f} ms there "
-            f"({sep['call_ms'] / sep['time_ms']:.0f}x its solve): the eager geometry stage and "
-            "the Jacobian and SVD for the standard errors, outside the solve, dominate."
+            f"({sep['call_ms'] / sep['time_ms']:.1f}x its solve): outside the solve, the "
+            "Jacobian at the optimum and its QR (for the standard errors), Moran's sums and "
+            "the report (bench_fit times the call against its own solve, call by call)."
         )
     f32 = [r for r in rows if r["dtype"] == "float32" and r["noise"] == 0]
     f64 = [r for r in rows if r["dtype"] == "float64" and r["noise"] == 0 and r["converged_frac"]]
