@@ -214,7 +214,7 @@ def _prepare(
 # images, a model selection's candidates, a benchmark's warm calls) reuses them instead
 # of ray casting (or rasterizing), compacting and indexing again (at 128x128 about 4 of
 # a warm fit's 14 ms). Least recently used entries go first beyond _COVERED_BYTES.
-_COVERED: dict[tuple, tuple[Any, jax.Array]] = {}
+_COVERED: dict[tuple, tuple[Any, jax.Array, int]] = {}  # fragments, neighbours, bytes
 _COVERED_BYTES = 128 * 2**20
 
 
@@ -225,13 +225,14 @@ def covered(scene: Scene) -> tuple[Any, jax.Array]:
     hit = None if key is None else _COVERED.pop(key, None)
     if hit is None:
         frags = compute_fragments(scene).compact()
-        hit = (frags, view_neighbours(scene, frags))
+        nb = view_neighbours(scene, frags)
+        hit = (frags, nb, sum(x.nbytes for x in jax.tree.leaves((frags, nb))))
+        if key is not None:  # a new entry: the least recently used go while over budget
+            while _COVERED and sum(e[2] for e in _COVERED.values()) + hit[2] > _COVERED_BYTES:
+                _COVERED.pop(next(iter(_COVERED)))
     if key is not None:
         _COVERED[key] = hit  # most recently used last
-        size = lambda: sum(x.nbytes for f in _COVERED.values() for x in jax.tree.leaves(f))
-        while len(_COVERED) > 1 and size() > _COVERED_BYTES:
-            _COVERED.pop(next(iter(_COVERED)))
-    return hit
+    return hit[0], hit[1]
 
 
 def _is_gray(scene: Scene) -> bool:

@@ -122,13 +122,24 @@ def _cache_bytes() -> int:
 def _camera_key(scene: Scene) -> tuple | None:
     """What the geometry stage reads of ``scene`` (the geometry, the camera, the viewport
     and the switches that change normals or sampling), hashable; None where any of it
-    is traced. A mesh's file is in its tree's static part, a sphere's radius a leaf."""
+    is traced. A sphere's radius is a leaf (its value, shape and dtype count); a mesh is
+    its file, resolved, and the file's modification time (a file written anew is
+    another mesh, as ``Mesh.mesh`` reads it)."""
     leaves = jax.tree.leaves((scene.geometry, scene.projection, scene.modelview))
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
         return None
-    values = tuple(np.asarray(x).tobytes() for x in leaves)
+    values = tuple((np.shape(x), np.asarray(x).dtype.str, np.asarray(x).tobytes()) for x in leaves)
+    geometry = scene.geometry
+    file = None
+    if hasattr(geometry, "file"):
+        path = geometry.file.resolve()
+        try:
+            file = (str(path), path.stat().st_mtime_ns)
+        except OSError:  # gone: reading it says so, where no fragments are kept
+            file = (str(path), None)
     return (
-        jax.tree.structure(scene.geometry),
+        jax.tree.structure(geometry),
+        file,
         scene.viewport,
         type(scene.projection),
         values,

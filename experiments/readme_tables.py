@@ -223,9 +223,9 @@ def bench_fit(d: dict[str, Any]) -> str:
     if "call_over_solve" in default:
         call_text = (
             f"A whole warm `ds.fit` call (the solve, the Jacobian at the optimum and the "
-            f"report) takes {default['call_seconds'] * 1e3:.1f} ms, "
-            f"{default['call_over_solve']:.2f}x its own solve (median over the calls; the "
-            "aim: at most 2x). "
+            f"report; the same camera each time, whose covered pixels `ds.fit` keeps) takes "
+            f"{default['call_seconds'] * 1e3:.1f} ms, {default['call_over_solve']:.2f}x its "
+            "own solve (median over the calls; the aim: at most 2x). "
         )
 
     b = d["bounds"]

@@ -15,7 +15,7 @@ from jax.test_util import check_grads
 from scipy import stats
 
 import diffshade as ds
-from diffshade import _engine, _fit, _params, _problem, _separable
+from diffshade import _engine, _fit, _params, _problem, _render, _separable
 from diffshade.cli import main as cli_main
 from tests.helpers import run_cli
 
@@ -296,7 +296,7 @@ def test_fits_from_one_camera_share_the_covered_pixels(monkeypatch, target):
     monkeypatch.setattr(_fit, "_COVERED", {})
     first = ds.fit((lecture(), target), "material.diffuse")
     (key,) = _fit._COVERED
-    frags, nb = _fit._COVERED[key]
+    frags, nb, _ = _fit._COVERED[key]
     dark = eqx.tree_at(lambda s: s.material.diffuse, lecture(), jnp.asarray([0.3, 0.3, 0.3, 1]))
     darker = np.asarray(ds.render(dark))
     again = ds.fit((lecture(), darker), "material.diffuse")
@@ -316,6 +316,15 @@ def test_fits_from_one_camera_share_the_covered_pixels(monkeypatch, target):
         int(np.sum(r2 <= r * r)) for r in (1, 0.8, 0.5)
     ]
     np.testing.assert_array_equal(np.asarray(nb), _fit.view_neighbours(lecture(), frags))
+    # Over the byte budget the least recently used entries go, never the newest.
+    _fit.covered(lecture())  # the first camera is now the most recently used
+    monkeypatch.setattr(_fit, "_COVERED_BYTES", sum(e[2] for e in _fit._COVERED.values()))
+    _fit.covered(lecture(viewport=ds.Viewport(40, 40)))
+    assert list(_fit._COVERED)[-2:] == [
+        key,
+        _render._camera_key(lecture(viewport=ds.Viewport(40, 40))),
+    ]
+    assert len(_fit._COVERED) == 3  # the oldest (radius 0.8) went
 
 
 def test_residual_gradients_in_unconstrained_space(target):

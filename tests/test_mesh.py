@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -64,6 +66,42 @@ def test_mesh_file_normals_are_used(tmp_path):
     )
     m = ds.Mesh(str(path)).mesh()
     np.testing.assert_allclose(m.normals, np.tile([0.6, 0, 0.8], (len(m.normals), 1)), atol=1e-7)
+
+
+def test_a_mesh_file_written_anew_is_rasterized_anew(tmp_path, monkeypatch):
+    """The fragments kept per camera are those of the file as it is now: a relative path
+    in another folder is another file, and a file rewritten in place (a new modification
+    time) is rasterized again."""
+    from diffshade import _render
+
+    monkeypatch.setattr(_render, "_MESH_CACHE", {})
+    square = "v -1 -1 0\nv 1 -1 0\nv 1 1 0\nv -1 1 0\nf 1 2 3\nf 1 3 4\n"
+    half = square.replace("f 1 3 4\n", "")  # the triangle (-1,-1), (1,-1), (1,1)
+    for name, text in (("a", square), ("b", half)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "quad.obj").write_text(text)
+        os.utime(tmp_path / name / "quad.obj", ns=(10**18, 10**18))  # the same times
+
+    def covered():
+        scene = ds.Scene(viewport=ds.Viewport(16, 16), geometry=ds.Mesh("quad.obj"))
+        return int(np.sum(np.asarray(ds.fragments(scene).covered)))
+
+    x = -1.5 + 3 * (np.arange(16) + 0.5) / 16  # pixel centres under glOrtho(-1.5, 1.5)
+    inside = np.abs(x) < 1
+    whole = int(inside.sum()) ** 2
+    # The lower right half, with the 10 centres on the diagonal: the triangle's upper
+    # left edge, whose centres OpenGL's fill rule keeps.
+    lower = int(np.sum(inside[None, :] & inside[:, None] & (x[None, :] >= x[::-1, None])))
+    monkeypatch.chdir(tmp_path / "a")
+    assert covered() == whole
+    monkeypatch.chdir(tmp_path / "b")
+    assert covered() == lower
+    path = tmp_path / "b" / "quad.obj"
+    path.write_text(square)
+    stat = path.stat()
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))
+    assert covered() == whole
+    assert len(_render._MESH_CACHE) == 3
 
 
 def test_mesh_errors(tmp_path):
