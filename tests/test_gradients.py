@@ -149,9 +149,9 @@ def test_lighting_gradients_random_points(kind, specular_model):
     xs = np.array([x for x in xs if away_from_kinks(build(jnp.asarray(x)), POINTS, NORMALS)])
     assert len(xs) >= N_POINTS // 2, "too few random points away from the kinks"
     xs = jnp.asarray(xs[:N_POINTS])
-    jf = jax.jit(jax.vmap(jax.jacfwd(f)))(xs)
-    jr = jax.jit(jax.vmap(jax.jacrev(f)))(xs)
-    fd = jax.jit(jax.vmap(lambda x: central_difference(f, x, 1e-6)))(xs)
+    jf, jr, fd = jax.jit(  # one program for the three
+        jax.vmap(lambda x: (jax.jacfwd(f)(x), jax.jacrev(f)(x), central_difference(f, x, 1e-6)))
+    )(xs)
     np.testing.assert_allclose(jf, jr, rtol=1e-11, atol=1e-12)
     scale = np.maximum(1.0, np.abs(np.asarray(jf)))
     err = np.abs(np.asarray(jf) - np.asarray(fd)) / scale
