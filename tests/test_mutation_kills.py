@@ -1123,7 +1123,8 @@ def test_report_jacobian_is_jacfwd_for_every_kind_of_parameter():
     and light colors, the global ambient, shininess, an attenuation and a light's
     position free, over two views (one with 2x2 footprints), float64; and the report's
     triangular factor from the tangents (one QR per channel) has R^T R = J^T J and J's
-    singular values, also with fewer pixels per channel than tangents (a 3x3 view)."""
+    singular values, also with fewer pixels per channel than tangents (a 3x3 view), and
+    in a mono scene (colors of one number: a tangent each)."""
     from diffshade import _fit, _params, _problem
 
     free = (
@@ -1131,9 +1132,9 @@ def test_report_jacobian_is_jacfwd_for_every_kind_of_parameter():
         "lights[1].specular,lights[1].linear_attenuation,lights[1].position"
     )
     one = _two_lights(ds.Viewport(7, 6))
-    params = _params.resolve(one, free)
 
     def problem(*scenes):
+        params = _params.resolve(scenes[0], free)
         views = [
             _fit._prepare_view(
                 k, ds.View(s, np.asarray(ds.render(s)) * 0.9), jnp.float64, True, False
@@ -1141,8 +1142,6 @@ def test_report_jacobian_is_jacfwd_for_every_kind_of_parameter():
             for k, s in enumerate(scenes)
         ]
         return _fit._Problem(views=tuple(v for v, _ in views), params=params, linear=())
-
-    theta = jnp.asarray(_params.initial(one, params)) * 1.1
 
     @jax.jit
     def both(theta, prob):
@@ -1152,8 +1151,23 @@ def test_report_jacobian_is_jacfwd_for_every_kind_of_parameter():
         return _problem.jacobian(theta, prob), want, _problem._residuals(theta, prob), R, t.T
 
     two = _two_lights(ds.Viewport(5, 5), samples_per_pixel=4)
-    for prob in (problem(one, two), problem(_two_lights(ds.Viewport(3, 3)))):
+    mono = ds.Scene(  # colors of one number each
+        viewport=ds.Viewport(6, 6),
+        geometry=ds.Sphere(),
+        channels="mono",
+        lights=(
+            ds.Light(position=(1.0, 1.0, 1.0, 0.0), diffuse=0.4, specular=0.0),
+            ds.Light(position=(-1.0, 0.5, 2.0, 1.0), linear_attenuation=0.5, specular=0.5),
+        ),
+        material=ds.Material(diffuse=0.5, specular=0.6, shininess=12.0),
+        light_model=ds.LightModel(ambient=0.2),
+    )
+    cases = (problem(one, two), problem(_two_lights(ds.Viewport(3, 3))), problem(mono))
+    shapes = []
+    for prob in cases:
+        theta = jnp.asarray(_params.initial(prob.views[0].scene, prob.params)) * 1.1
         (r, J), want, res, R, T = jax.tree.map(np.asarray, both(theta, prob))
+        shapes.append(T.shape)
         assert J.shape == want.shape == (r.shape[0], theta.shape[0])
         assert np.abs(want).sum(axis=0).min() > 0  # every column has an effect
         np.testing.assert_allclose(J, want, rtol=1e-13, atol=1e-15)
@@ -1165,4 +1179,5 @@ def test_report_jacobian_is_jacfwd_for_every_kind_of_parameter():
         s_R = np.linalg.svd(R, compute_uv=False)
         np.testing.assert_allclose(s_R[: s_J.size], s_J, rtol=0, atol=1e-12 * s_J[0])
         assert np.all(s_R[s_J.size :] <= 1e-12 * s_J[0])
-    assert T.shape[0] // 3 < T.shape[1]  # the 3x3 view: fewer rows than tangents
+    assert shapes[1][0] // 3 < shapes[1][1]  # the 3x3 view: fewer rows than tangents
+    assert shapes[2][1] == sum(q.size for q in cases[2].params)  # mono: one per number
