@@ -43,6 +43,7 @@ import optimistix as optx
 
 from ._edges import edge_pixels
 from ._engine import _precision, _solve, to_solved
+from ._lru import lookup
 from ._memory import check as check_memory
 from ._memory import fit_bytes
 from ._params import (
@@ -214,25 +215,19 @@ def _prepare(
 # images, a model selection's candidates, a benchmark's warm calls) reuses them instead
 # of ray casting (or rasterizing), compacting and indexing again (at 128x128 about 4 of
 # a warm fit's 14 ms). Least recently used entries go first beyond _COVERED_BYTES.
-_COVERED: dict[tuple, tuple[Any, jax.Array, int]] = {}  # fragments, neighbours, bytes
+_COVERED: dict[tuple, tuple[tuple[Any, jax.Array], int]] = {}  # ``_lru.lookup``'s entries
 _COVERED_BYTES = 128 * 2**20
 
 
 def covered(scene: Scene) -> tuple[Any, jax.Array]:
     """The compacted fragments of ``scene`` (concrete) and each covered pixel's
     neighbours (:func:`view_neighbours`), from the cache where the camera was seen."""
-    key = _camera_key(scene)
-    hit = None if key is None else _COVERED.pop(key, None)
-    if hit is None:
+
+    def make() -> tuple[Any, jax.Array]:
         frags = compute_fragments(scene).compact()
-        nb = view_neighbours(scene, frags)
-        hit = (frags, nb, sum(x.nbytes for x in jax.tree.leaves((frags, nb))))
-        if key is not None:  # a new entry: the least recently used go while over budget
-            while _COVERED and sum(e[2] for e in _COVERED.values()) + hit[2] > _COVERED_BYTES:
-                _COVERED.pop(next(iter(_COVERED)))
-    if key is not None:
-        _COVERED[key] = hit  # most recently used last
-    return hit[0], hit[1]
+        return frags, view_neighbours(scene, frags)
+
+    return lookup(_COVERED, _camera_key(scene), make, _COVERED_BYTES)
 
 
 def _is_gray(scene: Scene) -> bool:
@@ -323,10 +318,8 @@ def _on_8bit_levels(image: np.ndarray) -> bool:
     for part in (flat[:: max(1, flat.size // 1024)], flat):
         levels = part * 255
         steps = np.round(levels)
-        if not (
-            np.all(np.isfinite(levels))
-            and np.all(np.abs(levels - steps) <= 1e-6 + 1e-5 * np.abs(steps))
-        ):
+        # NaN and infinity fail the comparison (their difference is NaN).
+        if not np.all(np.abs(levels - steps) <= 1e-6 + 1e-5 * np.abs(steps)):
             return False
     return True
 

@@ -26,6 +26,7 @@ from ._geometry import (
     sphere_fragments,
 )
 from ._lighting import Terms, channel, color_sum, combine, lighting_terms, vertex_colors
+from ._lru import lookup
 from ._memory import check as check_memory
 from ._memory import max_memory, render_bytes
 from ._safe import Vec3
@@ -70,18 +71,9 @@ def fragments(scene: Scene) -> Fragments:
         lean = _without_lighting(scene)
         return _sphere_fragments(lean) if n == 1 else _sphere_footprints(lean)
     if hasattr(scene.geometry, "mesh"):
-        key = _camera_key(scene)
         stage = mesh_fragments if n == 1 else footprints
-        if key is None:  # traced (inside jit or vmap): no cache
-            return stage(scene)
-        if key in _MESH_CACHE:
-            _MESH_CACHE[key] = _MESH_CACHE.pop(key)  # most recently used last
-            return _MESH_CACHE[key]
-        frags = stage(scene)
-        _MESH_CACHE[key] = frags
-        while len(_MESH_CACHE) > 1 and _cache_bytes() > _MESH_CACHE_BYTES:
-            _MESH_CACHE.pop(next(iter(_MESH_CACHE)))  # least recently used
-        return frags
+        # Traced (inside jit or vmap), the key is None: not kept.
+        return lookup(_MESH_CACHE, _camera_key(scene), lambda: stage(scene), _MESH_CACHE_BYTES)
     raise ValueError(f"Scene.geometry: no renderer for {type(scene.geometry).__name__}")
 
 
@@ -111,12 +103,12 @@ _sphere_footprints = eqx.filter_jit(footprints)
 # same camera again reuse the fragments instead of rasterizing anew.
 # Least recently used entries go first once they hold more than _MESH_CACHE_BYTES (a
 # 128x128 frame's fragments take about 0.5 MB in float32, a 512x512 one about 7 MB).
-_MESH_CACHE: dict[tuple, Any] = {}
+_MESH_CACHE: dict[tuple, tuple[Any, int]] = {}  # ``_lru.lookup``'s (fragments, bytes)
 _MESH_CACHE_BYTES = 256 * 2**20
 
 
 def _cache_bytes() -> int:
-    return sum(getattr(x, "nbytes", 0) for f in _MESH_CACHE.values() for x in jax.tree.leaves(f))
+    return sum(entry[1] for entry in _MESH_CACHE.values())
 
 
 def _camera_key(scene: Scene) -> tuple | None:
@@ -128,7 +120,8 @@ def _camera_key(scene: Scene) -> tuple | None:
     leaves = jax.tree.leaves((scene.geometry, scene.projection, scene.modelview))
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
         return None
-    values = tuple((np.shape(x), np.asarray(x).dtype.str, np.asarray(x).tobytes()) for x in leaves)
+    arrays = [np.asarray(x) for x in leaves]
+    values = tuple((a.shape, a.dtype.str, a.tobytes()) for a in arrays)
     geometry = scene.geometry
     file = None
     if hasattr(geometry, "file"):

@@ -296,11 +296,11 @@ def test_fits_from_one_camera_share_the_covered_pixels(monkeypatch, target):
     monkeypatch.setattr(_fit, "_COVERED", {})
     first = ds.fit((lecture(), target), "material.diffuse")
     (key,) = _fit._COVERED
-    frags, nb, _ = _fit._COVERED[key]
+    (frags, nb), _ = _fit._COVERED[key]
     dark = eqx.tree_at(lambda s: s.material.diffuse, lecture(), jnp.asarray([0.3, 0.3, 0.3, 1]))
     darker = np.asarray(ds.render(dark))
     again = ds.fit((lecture(), darker), "material.diffuse")
-    assert list(_fit._COVERED) == [key] and _fit._COVERED[key][0] is frags
+    assert list(_fit._COVERED) == [key] and _fit._COVERED[key][0][0] is frags
     np.testing.assert_allclose(first.values, 0.5, rtol=1e-9)
     np.testing.assert_allclose(again.values, 0.3, rtol=1e-9)
     smaller, _ = _fit.covered(lecture(geometry=ds.Sphere(0.8)))
@@ -318,7 +318,7 @@ def test_fits_from_one_camera_share_the_covered_pixels(monkeypatch, target):
     np.testing.assert_array_equal(np.asarray(nb), _fit.view_neighbours(lecture(), frags))
     # Over the byte budget the least recently used entries go, never the newest.
     _fit.covered(lecture())  # the first camera is now the most recently used
-    monkeypatch.setattr(_fit, "_COVERED_BYTES", sum(e[2] for e in _fit._COVERED.values()))
+    monkeypatch.setattr(_fit, "_COVERED_BYTES", sum(e[1] for e in _fit._COVERED.values()))
     _fit.covered(lecture(viewport=ds.Viewport(40, 40)))
     assert list(_fit._COVERED)[-2:] == [
         key,
