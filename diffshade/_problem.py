@@ -110,7 +110,9 @@ def _plain_residuals(u: jax.Array, problem: _Problem) -> jax.Array:
 class Tangents(NamedTuple):
     """The residuals ``r`` ``(n,)`` at a point and their tangents ``T`` ``(n, d)``;
     ``columns[k]`` says which tangent and channel the Jacobian's column ``k`` is
-    (channel -1: every channel): see :func:`tangents`."""
+    (channel -1: every channel; a residual's channel is its index modulo ``channels``,
+    every view's residuals being its ``(n, C)`` samples in row-major order): see
+    :func:`tangents`."""
 
     r: jax.Array
     T: jax.Array
@@ -143,22 +145,6 @@ def tangents(theta: jax.Array, problem: _Problem) -> Tangents:
         lambda e: jax.jvp(lambda t: _residuals(t, problem), (theta,), (e,)), out_axes=(None, 1)
     )(jnp.asarray(E, theta.dtype))
     return Tangents(r, T, tuple(columns), channels)
-
-
-def _rows_channel(n: int, channels: int) -> jax.Array:
-    # A residual's channel is its index modulo the channels: every view's residuals are
-    # its (n, C) samples in row-major order.
-    return jnp.arange(n) % channels
-
-
-def jacobian(theta: jax.Array, problem: _Problem) -> tuple[jax.Array, jax.Array]:
-    """Residuals and their Jacobian ``(n, p)`` in natural parameters (from
-    :func:`tangents`)."""
-    t = tangents(theta, problem)
-    tangent = np.array([d for d, _ in t.columns])
-    own = np.array([c for _, c in t.columns])
-    keep = (own < 0) | (_rows_channel(t.r.shape[0], t.channels)[:, None] == own)
-    return t.r, jnp.where(keep, t.T[:, tangent], 0.0)
 
 
 def triangular_factor(T: jax.Array, columns: Sequence[tuple[int, int]], channels: int) -> jax.Array:

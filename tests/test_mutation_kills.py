@@ -1118,13 +1118,13 @@ def test_summarize_in_float32():
 
 
 def test_report_jacobian_is_jacfwd_for_every_kind_of_parameter():
-    """The report's Jacobian (``_problem.jacobian``: one tangent per RGB color, split by
-    channel) equals ``jax.jacfwd`` of the residuals, column by column, with material
-    and light colors, the global ambient, shininess, an attenuation and a light's
-    position free, over two views (one with 2x2 footprints), float64; and the report's
-    triangular factor from the tangents (one QR per channel) has R^T R = J^T J and J's
-    singular values, also with fewer pixels per channel than tangents (a 3x3 view), and
-    in a mono scene (colors of one number: a tangent each)."""
+    """The report's Jacobian (``_problem.tangents``: one tangent per RGB color, split by
+    channel into the columns it names) equals ``jax.jacfwd`` of the residuals, column by
+    column, with material and light colors, the global ambient, shininess, an
+    attenuation and a light's position free, over two views (one with 2x2 footprints),
+    float64; and the report's triangular factor from the tangents (one QR per channel)
+    has R^T R = J^T J and J's singular values, also with fewer pixels per channel than
+    tangents (a 3x3 view), and in a mono scene (colors of one number: a tangent each)."""
     from diffshade import _fit, _params, _problem
 
     free = (
@@ -1148,7 +1148,12 @@ def test_report_jacobian_is_jacfwd_for_every_kind_of_parameter():
         t = _problem.tangents(theta, prob)
         R = _problem.triangular_factor(t.T, t.columns, t.channels)
         want = jax.jacfwd(lambda u: _problem._residuals(u, prob))(theta)
-        return _problem.jacobian(theta, prob), want, _problem._residuals(theta, prob), R, t.T
+        # Column k: tangent columns[k][0] on the rows of channel columns[k][1] (-1: all).
+        tangent = np.array([d for d, _ in t.columns])
+        own = np.array([c for _, c in t.columns])
+        channel = jnp.arange(t.r.shape[0]) % t.channels
+        J = jnp.where((own < 0) | (channel[:, None] == own), t.T[:, tangent], 0.0)
+        return (t.r, J), want, _problem._residuals(theta, prob), R, t.T
 
     two = _two_lights(ds.Viewport(5, 5), samples_per_pixel=4)
     mono = ds.Scene(  # colors of one number each
