@@ -318,8 +318,11 @@ def _on_8bit_levels(image: np.ndarray) -> bool:
     for part in (flat[:: max(1, flat.size // 1024)], flat):
         levels = part * 255
         steps = np.round(levels)
-        # NaN and infinity fail the comparison (their difference is NaN).
-        if not np.all(np.abs(levels - steps) <= 1e-6 + 1e-5 * np.abs(steps)):
+        # Finite first: infinity minus itself would warn (and fail the comparison anyway).
+        if not (
+            np.all(np.isfinite(levels))
+            and np.all(np.abs(levels - steps) <= 1e-6 + 1e-5 * np.abs(steps))
+        ):
             return False
     return True
 
