@@ -22,12 +22,12 @@ import contextlib
 from collections.abc import Sequence
 from typing import Any, Protocol
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ._export import exportable
 from ._params import BOUNDARY_OFFSET, Param, lower_bound, split
 from ._problem import (
     _lower,
@@ -327,7 +327,7 @@ def plain_solve(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, b
     return _natural(problem.params, u, problem.log), result, steps
 
 
-@eqx.filter_jit
+@exportable
 def _solve_separable(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
     """:func:`separable_solve` with its result as an integer code (made in the program,
     not by an eager promotion afterwards)."""
@@ -337,7 +337,7 @@ def _solve_separable(problem: _Problem, u0: jax.Array, solver: Any, max_steps: i
     return theta, status_code(result), steps, valid, rss
 
 
-@eqx.filter_jit
+@exportable
 def _solve_plain(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
     """:func:`plain_solve` with its result as an integer code."""
     theta, result, steps = plain_solve(problem, u0, solver, max_steps)
@@ -352,7 +352,7 @@ def _precision(dtype: Any) -> Any:
     return contextlib.nullcontext()
 
 
-@eqx.filter_jit
+@exportable
 def _rss_jit(theta: jax.Array, problem: _Problem) -> jax.Array:
     return _sum_of_squares(_residuals(theta, problem))
 
@@ -411,7 +411,7 @@ def shininess_scan(
     return jnp.where(found, start, u0), found, costs[best], costs[-1]
 
 
-_shininess_scan = eqx.filter_jit(shininess_scan)
+_shininess_scan = exportable(shininess_scan)
 
 
 class _Single:

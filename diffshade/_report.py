@@ -17,11 +17,11 @@ import math
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._export import exportable, register
 from ._params import Param, inject_values, lower_bound, split
 from ._problem import View, _Problem, tangents, triangular_factor
 from ._scene import Scene
@@ -142,6 +142,7 @@ def by_name(params: Sequence[Param], flat: Any) -> dict[str, Any]:  # pragma: no
     }
 
 
+@register
 class Summary(NamedTuple):
     """What the report reads of an optimum, reduced in JAX (one program, vmapped over
     the items of a batch): the samples used, the residual sum of squares, whether the
@@ -188,7 +189,7 @@ def summarize(theta: jax.Array, problem: _Problem, materialize: bool = True) -> 
     return Summary(count, jnp.sum(r * r), finite, R, sums)
 
 
-_summarize = eqx.filter_jit(summarize)
+_summarize = exportable(summarize)
 
 
 def _target_eps(problem: _Problem) -> float:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import os
 import sys
@@ -146,20 +147,44 @@ def _short(v, digits: int = 3) -> str:
 
 
 def _start_jax(fits: bool = True) -> None:
-    """Load JAX for a command, diffshade's XLA flags set first; a command that fits also
-    turns on 64-bit floats and the persistent compilation cache. The commands call it
-    after checking their arguments, so that ``--help`` and usage errors never load JAX."""
-    set_cpu_flags(warn=False)  # called from Python after JAX started: nothing to set
-    if fits:
+    """Load JAX and the modules a command needs, diffshade's XLA flags set first; a
+    command that fits also turns on 64-bit floats and the persistent compilation cache.
+    The commands call it after checking their arguments, so that ``--help`` and usage
+    errors never load JAX.
+
+    In the command's own process (:func:`program`), the modules are loaded with the
+    garbage collector off, and what they made is then frozen out of its reach
+    (``gc.freeze``): they are hundreds of thousands of objects that live as long as the
+    process, which the collections during the imports (and every full one after them)
+    would walk again and again for nothing. Measured: a second ``diffshade fit`` process
+    on one problem 1.76-1.77 s against 2.02-2.35 s with the collector on (128x128,
+    2-core Xeon). Called from Python (:func:`main`), the collector is left alone."""
+    own = _OWN_PROCESS and gc.isenabled()
+    if own:
+        gc.disable()
+    try:
+        set_cpu_flags(warn=False)  # called from Python after JAX started: nothing to set
         import jax  # noqa: PLC0415
 
-        jax.config.update("jax_enable_x64", True)
-        _enable_compile_cache()
+        from . import _io  # noqa: F401, PLC0415
+
+        if fits:
+            from . import _batchfile, _fit  # noqa: F401, PLC0415
+
+            jax.config.update("jax_enable_x64", True)
+            _enable_compile_cache()
+        else:
+            from . import _render  # noqa: F401, PLC0415
+    finally:
+        if own:
+            gc.freeze()
+            gc.enable()
 
 
 def _enable_compile_cache() -> None:
     """JAX's persistent compilation cache, so that a second ``diffshade`` process on the
-    same problem reuses the compiled solve (every compile is cached, however short)."""
+    same problem reuses the compiled solve (every compile is cached, however short), and
+    the fit's exported programs beside it (``_export``: it skips tracing them too)."""
     import jax  # noqa: PLC0415
 
     default = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "diffshade"
@@ -171,6 +196,9 @@ def _enable_compile_cache() -> None:
     jax.config.update("jax_compilation_cache_dir", str(cache))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    from ._export import enable  # noqa: PLC0415
+
+    enable(cache / "exported")
 
 
 def _fit(args: argparse.Namespace) -> int:
@@ -622,6 +650,17 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default=".", help="folder for the images (default: here)")
     d.set_defaults(run=_demo)
     return p
+
+
+_OWN_PROCESS = False  # set by :func:`program`: the process is the command's alone
+
+
+def program() -> int:
+    """The ``diffshade`` command: :func:`main` in a process of its own, which may tune
+    the process's garbage collector for its start (see :func:`_start_jax`)."""
+    global _OWN_PROCESS
+    _OWN_PROCESS = True
+    return main()
 
 
 def main(argv: list[str] | None = None) -> int:

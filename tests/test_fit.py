@@ -418,6 +418,11 @@ def test_fit_command(tmp_path, target, capsys):
     )
     assert any((tmp_path / "cache").iterdir())
     assert again["compile_seconds"] < out["compile_seconds"]
+    # ... and the solve and report programs the first exported (``_export``), read back
+    # instead of traced: the same programs, the same numbers.
+    kept = sorted(p.name.split("-")[0] for p in (tmp_path / "cache" / "exported").iterdir())
+    assert kept == ["solve_separable", "summarize"]
+    assert (again["params"], again["stderr"]) == (out["params"], out["stderr"])
     # The table and an error, in-process (the command's own entry point: no third and
     # fourth process to start and compile in).
     files = [str(tmp_path / "start.json"), str(tmp_path / "t.exr")]

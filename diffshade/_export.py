@@ -1,0 +1,253 @@
+"""A fit's programs kept across processes, keyed by the problem's structure.
+
+JAX's persistent compilation cache lets a second process skip compiling a program, but
+not tracing it to a jaxpr and lowering that to StableHLO: for the separable solve at
+128x128 about 0.5 s of a second ``diffshade fit`` process, more than the solve and the
+report together. A program made by :func:`exportable` is, once :func:`enable` names a
+folder, exported (``jax.export``) on its first call and written there; a later process
+on a problem of the same structure reads it back and runs it, its compiled code then
+coming from JAX's cache. The commands enable it beside that cache.
+
+The key is everything the program is traced from apart from the arrays' values: the
+program, its arguments' structure with every static field (the parameters, the shading
+switches, the solver and its settings, the step limit) and each array's shape and
+dtype, the versions of JAX, equinox, optimistix and lineax, diffshade's own source,
+and the JAX settings that change tracing. Where an argument holds something that cannot
+be keyed faithfully (a lambda, an object of a class from outside these packages, whose
+code could change between processes), the program is not exported: it runs as an
+ordinary jitted function, as it does while no folder is enabled.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import enum
+import functools
+import hashlib
+import os
+import sys
+import tempfile
+import types
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import numpy as np
+
+_FOLDER: Path | None = None
+_RUNS: dict[str, Callable] = {}  # key -> the exported program's jitted call, this process
+_NOT_EXPORTED: set[str] = set()  # keys whose export failed in this process
+
+# Packages whose classes and functions may appear in a key by name: their code is
+# covered by the versions (or, for diffshade, the source) in the key.
+_KEYED_PACKAGES = ("diffshade", "optimistix", "lineax", "equinox", "jax", "jaxlib", "numpy")
+_CONFIG = (
+    "jax_enable_x64",
+    "jax_default_matmul_precision",
+    "jax_numpy_rank_promotion",
+    "jax_numpy_dtype_promotion",
+    "jax_enable_checks",
+    "jax_debug_nans",
+    "jax_debug_infs",
+)
+
+
+class _Unkeyable(Exception):
+    """An argument that a key cannot describe faithfully."""
+
+
+def enable(folder: str | os.PathLike | None) -> None:
+    """Keep exported programs in ``folder`` (created where missing); None: none kept
+    (every program an ordinary jitted function)."""
+    global _FOLDER
+    if folder is None:
+        _FOLDER = None
+        return
+    path = Path(folder)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        _FOLDER = None  # no writable folder: trace every time
+        return
+    _FOLDER = path
+
+
+def folder() -> Path | None:
+    return _FOLDER
+
+
+@functools.cache
+def _environment() -> str:
+    """The versions of the packages traced through, and a digest of diffshade's source."""
+    import jaxlib  # noqa: PLC0415
+    import lineax  # noqa: PLC0415
+    import optimistix  # noqa: PLC0415
+
+    versions = [getattr(m, "__version__", "?") for m in (jax, jaxlib, eqx, optimistix, lineax, np)]
+    return "|".join([*versions, source_digest(Path(__file__).parent)])
+
+
+def source_digest(folder: Path) -> str:
+    """A digest of the Python files in ``folder``, their names and contents."""
+    digest = hashlib.sha256()
+    for path in sorted(folder.glob("*.py")):
+        digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+def _name_of(obj: Any) -> str:
+    """``module.qualname`` of a class or function that can be found again by that name
+    in one of :data:`_KEYED_PACKAGES` (so its code is covered by the key)."""
+    module = getattr(obj, "__module__", None) or ""
+    qualname = getattr(obj, "__qualname__", None) or ""
+    if module.split(".")[0] not in _KEYED_PACKAGES or "<" in qualname:
+        raise _Unkeyable(f"{module}.{qualname}")
+    found = sys.modules.get(module)
+    for part in qualname.split("."):
+        found = getattr(found, part, None)
+    if found is not obj:
+        raise _Unkeyable(f"{module}.{qualname}")
+    return f"{module}.{qualname}"
+
+
+def describe(x: Any, out: list[str]) -> None:
+    """Append to ``out`` a description of ``x`` that two processes give alike exactly
+    when they would trace the same program from it: arrays by shape and dtype, all else
+    by value. Raises :class:`_Unkeyable` for what cannot be described so."""
+    if eqx.is_array(x):
+        weak = bool(getattr(x, "weak_type", False))
+        out.append(f"A{tuple(x.shape)}{x.dtype}{'w' if weak else ''}")
+    elif x is None or isinstance(x, bool | int | float | complex | str | bytes):
+        out.append(f"{type(x).__name__}:{x!r}")
+    elif isinstance(x, enum.Enum):
+        out.append(f"E{_name_of(type(x))}.{x.name}")
+    elif isinstance(x, tuple) and hasattr(x, "_fields"):  # a NamedTuple
+        out.append(f"N{_name_of(type(x))}(")
+        for value in x:
+            describe(value, out)
+        out.append(")")
+    elif type(x) in (tuple, list):
+        out.append("(" if type(x) is tuple else "[")
+        for value in x:
+            describe(value, out)
+        out.append(")")
+    elif type(x) is dict:
+        out.append("{")
+        for k in sorted(x, key=repr):
+            describe(k, out)
+            describe(x[k], out)
+        out.append("}")
+    elif type(x) in (set, frozenset):
+        parts = []
+        for value in x:
+            one: list[str] = []
+            describe(value, one)
+            parts.append(" ".join(one))
+        out.append("S{" + ",".join(sorted(parts)) + "}")
+    elif dataclasses.is_dataclass(x) and not isinstance(x, type):  # eqx.Module included
+        out.append(f"D{_name_of(type(x))}(")
+        for field in dataclasses.fields(x):
+            out.append(field.name + "=")
+            describe(getattr(x, field.name, None), out)
+        out.append(")")
+    elif isinstance(x, type | types.FunctionType | types.BuiltinFunctionType):
+        out.append(f"F{_name_of(x)}")
+    else:
+        raise _Unkeyable(type(x).__qualname__)
+
+
+def _key(program: str, args: tuple) -> str:
+    parts = [program, _environment(), jax.default_backend()]
+    parts += [f"{name}={getattr(jax.config, name)!r}" for name in _CONFIG]
+    describe(args, parts)
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+
+def exportable(fn: Callable) -> Callable:
+    """``fn`` jitted (``eqx.filter_jit``: arrays traced, all else static), and exported
+    by its key while a folder is enabled. ``fn`` must return arrays in tuples, lists,
+    dicts or NamedTuples registered with ``jax.export`` (see :func:`register`)."""
+    jitted = eqx.filter_jit(fn)
+    program = f"{fn.__module__}.{fn.__qualname__}"
+
+    @functools.wraps(fn)
+    def call(*args: Any) -> Any:
+        if _FOLDER is None:
+            return jitted(*args)
+        try:
+            key = _key(program, args)
+        except _Unkeyable:
+            return jitted(*args)
+        dynamic, static = eqx.partition(args, eqx.is_array)
+        leaves, treedef = jax.tree.flatten(dynamic)
+        run = _RUNS.get(key)
+        if run is None and key not in _NOT_EXPORTED:
+            run = _load(key, program) or _export(key, program, fn, static, treedef, leaves)
+        if run is None:
+            return jitted(*args)
+        return run(*leaves)
+
+    call.jitted = jitted  # type: ignore[attr-defined]
+    return call
+
+
+def _path(key: str, program: str) -> Path:
+    assert _FOLDER is not None
+    return _FOLDER / f"{program.rsplit('.', 1)[-1].strip('_')}-{key}.jaxexport"
+
+
+def _load(key: str, program: str) -> Callable | None:
+    try:
+        data = _path(key, program).read_bytes()
+    except OSError:
+        return None
+    try:
+        exported = jax.export.deserialize(bytearray(data))
+    except Exception:  # noqa: BLE001  (a truncated or foreign file: exported anew)
+        return None
+    run = _RUNS[key] = jax.jit(exported.call)
+    return run
+
+
+def _export(
+    key: str, program: str, fn: Callable, static: Any, treedef: Any, leaves: list
+) -> Callable | None:
+    def flat(*values: Any) -> Any:
+        return fn(*eqx.combine(jax.tree.unflatten(treedef, values), static))
+
+    try:
+        exported = jax.export.export(jax.jit(flat))(*leaves)
+        data = exported.serialize()
+    except Exception:  # noqa: BLE001  (what jax.export cannot serialize: jitted instead)
+        _NOT_EXPORTED.add(key)
+        return None
+    _write(_path(key, program), data)
+    run = _RUNS[key] = jax.jit(exported.call)
+    return run
+
+
+def _write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` whole or not at all (a temporary file renamed into
+    place: a process reading it never sees part of it)."""
+    try:
+        fd, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    except OSError:
+        return  # a folder that cannot be written: the program is not kept
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(temporary, path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.unlink(temporary)
+
+
+def register(cls: type) -> type:
+    """Let a NamedTuple be a result of an exported program (``jax.export`` serializes
+    the trees of results; it knows tuples, lists and dicts)."""
+    name = f"{cls.__module__}.{cls.__qualname__}"
+    jax.export.register_namedtuple_serialization(cls, serialized_name=name)
+    return cls
