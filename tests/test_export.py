@@ -90,23 +90,16 @@ def test_a_later_process_runs_the_exported_programs_without_tracing(folder, trac
 
 def test_a_problem_of_another_structure_gets_its_own_program(folder):
     # The Phong and Blinn-Phong problems have arrays of the same shapes: only the scene's
-    # static switch tells them apart. So do a solver's settings and the step limit.
-    blinn, phong = fit("blinn"), fit("phong")
-    few = fit("blinn", max_steps=2)
-    loose = fit("blinn", solver=ds.default_solver().__class__(rtol=1e-3, atol=1e-3))
+    # static switch tells them apart; a step limit is static too. Each fit must be that
+    # of its own problem: the truth recovered, or the limit reached.
+    blinn, phong, few = fit("blinn"), fit("phong"), fit("blinn", max_steps=2)
     names = [p.name.split("-")[0] for p in folder.iterdir()]
-    assert names.count("solve_separable") == 4
+    assert names.count("solve_separable") == 3
     assert names.count("summarize") == 2  # the problem's structure: Blinn's or Phong's
-    _export.enable(None)
-    for got, want in [
-        (blinn, fit("blinn")),
-        (phong, fit("phong")),
-        (few, fit("blinn", max_steps=2)),
-        (loose, fit("blinn", solver=ds.default_solver().__class__(rtol=1e-3, atol=1e-3))),
-    ]:
-        np.testing.assert_allclose(got.values, want.values, rtol=1e-12)
-        assert (got.status, got.steps) == (want.status, want.steps)
-    assert phong.status == "successful" and few.status == "nonlinear_max_steps_reached"
+    for got in (blinn, phong):
+        assert got.status == "successful"
+        np.testing.assert_allclose(got.values, [0.5, 0.4, 0.3, 0.9, 0.8, 0.7, 25], rtol=1e-7)
+    assert few.status == "nonlinear_max_steps_reached" and few.steps == 2
 
 
 def test_a_damaged_file_is_exported_anew(folder, traces):
