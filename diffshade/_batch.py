@@ -8,8 +8,9 @@ the batch axis sharded across a ``jax.sharding.Mesh`` (all devices by default; a
 Items that end early under ``vmap`` would wait for the slowest one, since a vmapped
 ``while_loop`` runs until every item is done. Here the solve runs in rounds of at most
 ``round_steps`` steps; after each round the finished items leave the batch, and the
-rest (compacted, padded to a power of two so that few shapes are compiled) restart from
-where they stopped. The phases (separable solve, shininess-scan restart, plain finish)
+rest (compacted) restart from where they stopped. Every round of a phase runs one
+compiled program: rows go in calls of one size (a power of two of at most
+:data:`CHUNK_ROWS` per device), all of a round's calls made before any is waited for. The phases (separable solve, shininess-scan restart, plain finish)
 are ``_engine.drive``'s, as in :func:`diffshade.fit`, each run on the items that need
 it; each item is reported by the code that reports a single fit. One failing item never
 affects the others: each has its own status, and no NaN crosses items.
@@ -95,10 +96,15 @@ class BatchResult:
 # one process: 1.32 s per 1000 fits with 6, 1.35 with 7, 1.46 with 8, 1.60 with 5.
 ROUND_STEPS = 6
 
-# Up to this many rows per device, a later round runs at the first round's padded size
-# (its program again) rather than compacted to a smaller one: compiling a second
-# program costs seconds, solving the padding rows of a small batch milliseconds.
-SMALL_BATCH = 64
+# Every round of a phase runs one program: the first round's padded size, at most this
+# many rows per device, in as many calls as the rows need. A later round's rows are
+# compacted and padded back to that size rather than compiled for a smaller one:
+# compiling a second program costs seconds, solving a round's padding rows far less.
+# Measured on bench_batch's 1000 items (2-core Xeon, one device, medians of 4
+# alternating warm calls): 1.25 s with 32 rows a call, 1.26 with 64, 1.31 with 128,
+# 1.63 with 256 and 2.15 with 1024; the first call compiles about 3 s against 5 with a
+# second, compacted program (bench_batch.py --baseline).
+CHUNK_ROWS = 64
 
 # No batch is padded to fewer rows than this (per device): batches of 1 to 8 items (a
 # small dataset, a resumed run's last items, a phase that only a few items reach) share
@@ -269,6 +275,14 @@ def _run_sharded(
     the devices work at the same time, each on its own shard, with no collective inside
     a solve (a vmapped solve's loop ends when its own shard is done). Across hosts the
     results are gathered with ``jax.experimental.multihost_utils``."""
+    return _gather(devices, _dispatch(devices, on_device, solve, arrays, per_row, dtype))
+
+
+def _dispatch(
+    devices: list, on_device: dict, solve: Any, arrays: tuple, per_row: tuple, dtype: Any
+) -> tuple[int, list]:
+    """:func:`_run_sharded`'s calls, made and not waited for: the row count and each
+    local device's pending results."""
     n = len(per_row[0])
     per = -(-n // len(devices))
     futures = []
@@ -279,6 +293,12 @@ def _run_sharded(
         args = jax.device_put(jax.tree.map(lambda a, rows=rows: a[rows], arrays), device)
         host = tuple(jax.device_put(jnp.asarray(a[rows], dtype), device) for a in per_row)
         futures.append((k, solve(on_device[device], args, host)))
+    return n, futures
+
+
+def _gather(devices: list, pending: tuple[int, list]) -> Any:
+    """The results of :func:`_dispatch`'s calls, on the host, in row order."""
+    n, futures = pending
     local = {k: jax.tree.map(np.asarray, out) for k, out in futures}
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils  # noqa: PLC0415
@@ -551,21 +571,28 @@ def fit_batch(
 class _Sharded:
     """The engine's runner for a batch: each phase one vmapped solve per device shard,
     in rounds (``round_steps``, then the rest of ``max_steps`` for the rows still going,
-    compacted to a power-of-two size)."""
+    compacted), each round in calls of the first round's size."""
 
     def __init__(self, **kw: Any) -> None:
         self.__dict__.update(kw)
         self.rounds = 0
 
     def _sharded(self, fn: Any, rows: np.ndarray, *per_row: np.ndarray, size=None) -> Any:
+        return self._collect(self._start(fn, rows, *per_row, size=size))
+
+    def _start(self, fn: Any, rows: np.ndarray, *per_row: np.ndarray, size=None) -> tuple:
+        """``fn`` on ``rows`` padded to ``size`` (default: their bucket), dispatched and
+        not waited for (:meth:`_collect` waits)."""
         size = _bucket(len(rows), len(self.devices)) if size is None else size
         pad = np.concatenate([np.arange(len(rows)), np.zeros(size - len(rows), np.int64)])
         padded_rows = rows[pad]
         host = tuple(np.asarray(a)[pad] for a in per_row)
-        out = _run_sharded(
-            self.devices, self.on_device, fn, self.arrays_for(padded_rows), host, self.dtype
-        )
-        return jax.tree.map(lambda a: np.asarray(a)[: len(rows)], out)
+        arrays = self.arrays_for(padded_rows)
+        return len(rows), _dispatch(self.devices, self.on_device, fn, arrays, host, self.dtype)
+
+    def _collect(self, started: tuple) -> Any:
+        n, pending = started
+        return jax.tree.map(lambda a: np.asarray(a)[:n], _gather(self.devices, pending))
 
     def _solve(self, rows: np.ndarray, u: np.ndarray, plain: bool) -> tuple:
         theta = np.zeros((len(rows), u.shape[1]))
@@ -575,10 +602,9 @@ class _Sharded:
         active = np.arange(len(rows))
         u = np.array(u, np.float64)
         first = min(self.round_steps, self.max_steps)
-        # The rows still going are compacted each round; in a small batch they are padded
-        # back to the first round's size instead, so that every round reuses its program.
-        size = _bucket(len(rows), len(self.devices))
-        size = size if size <= SMALL_BATCH * len(self.devices) else None
+        # The rows still going are compacted each round and run in calls of one size
+        # (:data:`CHUNK_ROWS`), so that every round reuses the first round's program.
+        size = min(_bucket(len(rows), len(self.devices)), CHUNK_ROWS * len(self.devices))
         for budget in (first, self.max_steps - first):
             if not len(active) or budget <= 0:
                 break
@@ -596,7 +622,13 @@ class _Sharded:
                     plain=plain,
                 )
 
-            th, cd, st, ok = self._sharded(solve, rows[active], u[active], size=size)
+            # All of a round's calls are made before any is waited for: they run at once.
+            started = [
+                self._start(solve, rows[at], u[at], size=size)
+                for at in np.array_split(active, -(-len(active) // size))
+            ]
+            parts = [self._collect(x) for x in started]
+            th, cd, st, ok = (np.concatenate(x) for x in zip(*parts, strict=True))
             theta[active], code[active], valid[active] = th, cd, ok
             steps[active] += st
             going = cd == MAX_STEPS

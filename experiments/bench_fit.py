@@ -8,7 +8,8 @@ plain solve, ``scipy.optimize.least_squares`` (methods "lm" and "trf") with
 finite-difference Jacobians on a NumPy renderer of the same scene written on component
 arrays, and Adam (optax, at most 5000 steps, jitted), to the same error or to the best
 error Adam reaches within its cap. Also: compile times, and a second ``diffshade fit``
-process on the same problem reusing compiled code from JAX's persistent cache. And a
+process on the same problem reusing the first's exported programs and their compiled
+code from JAX's persistent cache. And a
 term the image lacks (``bench_bounds``): a Lambert target fitted with specular and
 shininess free, against the diffuse-only fit, and ``ds.select_model`` on it. And the
 demo's fit (``bench_demo``): a smooth-shaded glut sphere, solved per vertex and on the

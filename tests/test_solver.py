@@ -101,3 +101,27 @@ def test_a_small_batchs_later_round_reuses_the_first_rounds_program(monkeypatch)
     assert sizes == [16, 16]
     np.testing.assert_allclose(r.values[:5], truth[:5], rtol=1e-6)
     np.testing.assert_allclose(r.values[8:13], truth[:5], rtol=1e-6)
+
+
+def test_a_large_batchs_rounds_run_one_program_in_calls_of_one_size(monkeypatch):
+    """More rows than a call takes (``CHUNK_ROWS``, 8 here): the worker's 8 items five
+    times over, round budget 4. Every call of both rounds is of one size (one compiled
+    solve), the first round's 40 rows in 5 calls, the 15 still going in 2, and every item
+    gets its own result back (the copies of item k recover item k's truth)."""
+    template, images, truth, lights = problem()
+    copies = 5
+    images, lights = np.concatenate([images] * copies), np.concatenate([lights] * copies)
+    monkeypatch.setattr(_batch, "CHUNK_ROWS", 8)
+    sizes = []
+    real = _batch._solve_jit
+    monkeypatch.setattr(
+        _batch, "_solve_jit", lambda *a, **k: sizes.append(len(a[2])) or real(*a, **k)
+    )
+    overrides = {"lights[0].position": lights}
+    r = ds.fit_batch([(template, images)], FREE, round_steps=4, overrides=overrides)
+    per_call = 8 * len(jax.devices())
+    going = sum(s > 4 for s in r.steps)
+    assert r.rounds == 2 and going == 3 * copies
+    assert sizes == [per_call] * (-(-8 * copies // per_call) + -(-going // per_call))
+    for k in range(copies):
+        np.testing.assert_allclose(r.values[8 * k : 8 * k + 5], truth[:5], rtol=1e-6)
