@@ -10,9 +10,10 @@ Items that end early under ``vmap`` would wait for the slowest one, since a vmap
 ``round_steps`` steps; after each round the finished items leave the batch, and the
 rest (compacted) restart from where they stopped. Every round of a phase runs one
 compiled program: rows go in calls of one size (a power of two of at most
-:data:`CHUNK_ROWS` per device), all of a round's calls made before any is waited for. The phases (separable solve, shininess-scan restart, plain finish)
-are ``_engine.drive``'s, as in :func:`diffshade.fit`, each run on the items that need
-it; each item is reported by the code that reports a single fit. One failing item never
+:data:`CHUNK_ROWS` per device), all of a round's calls made before any is waited for.
+The phases (separable solve, shininess-scan restart, plain finish) are
+``_engine.drive``'s, as in :func:`diffshade.fit`, each run on the items that need it;
+each item is reported by the code that reports a single fit. One failing item never
 affects the others: each has its own status, and no NaN crosses items.
 """
 
