@@ -76,6 +76,7 @@ def enable(folder: str | os.PathLike | None) -> None:
 
 
 def folder() -> Path | None:
+    """The folder that :func:`enable` named (None while none is)."""
     return _FOLDER
 
 
@@ -168,8 +169,9 @@ def _key(program: str, args: tuple) -> str:
 
 def exportable(fn: Callable) -> Callable:
     """``fn`` jitted (``eqx.filter_jit``: arrays traced, all else static), and exported
-    by its key while a folder is enabled. ``fn`` must return arrays in tuples, lists,
-    dicts or NamedTuples registered with ``jax.export`` (see :func:`register`)."""
+    by its key while a folder is enabled. ``fn`` takes its arguments by position and
+    returns arrays in tuples, lists, dicts or NamedTuples registered with ``jax.export``
+    (see :func:`register`)."""
     jitted = eqx.filter_jit(fn)
     program = f"{fn.__module__}.{fn.__qualname__}"
 
@@ -190,7 +192,6 @@ def exportable(fn: Callable) -> Callable:
             return jitted(*args)
         return run(*leaves)
 
-    call.jitted = jitted  # type: ignore[attr-defined]
     return call
 
 
