@@ -73,9 +73,10 @@ def test_a_later_process_runs_the_exported_programs_without_tracing(folder, trac
     first = fit()
     names = sorted(p.name.split("-")[0] for p in folder.iterdir())
     assert names == ["solve_separable", "summarize"]
-    # Another process: nothing of this one's exports in memory; JAX's own caches cleared.
+    # Another process: nothing of this one's exports in memory. (The programs read back
+    # are new functions to jit: their compiled code comes from JAX's persistent cache,
+    # not from this process's jit caches, which need no clearing.)
     _export._RUNS.clear()
-    jax.clear_caches()
     before = traces[0]
     again = fit()
     assert traces[0] == before  # read back, not traced

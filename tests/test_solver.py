@@ -82,14 +82,11 @@ def test_a_start_with_non_finite_residuals_is_reported_and_left_alone():
     np.testing.assert_array_equal(sol.value, Y0)
 
 
-def test_a_small_batchs_later_round_reuses_the_first_rounds_program(monkeypatch):
-    """Round budget 4 on the worker's 8 items twice over (padded size 16): 10 end in the
-    first round (those of 4 steps, and the 6 without a solution), 6 go on; that round
-    runs at the first round's padded size (its compiled solve again), not compacted to
-    8. The sizes are those the solves are called with (what an earlier test compiled
-    does not matter)."""
+def fit_copies(monkeypatch, copies: int):
+    """The worker's 8 items ``copies`` times over, fitted with round budget 4: the
+    result, the batch sizes the solves were called with, and the items' truth."""
     template, images, truth, lights = problem()
-    images, lights = np.concatenate([images, images]), np.concatenate([lights, lights])
+    images, lights = np.concatenate([images] * copies), np.concatenate([lights] * copies)
     sizes = []
     real = _batch._solve_jit
     monkeypatch.setattr(
@@ -97,6 +94,16 @@ def test_a_small_batchs_later_round_reuses_the_first_rounds_program(monkeypatch)
     )
     overrides = {"lights[0].position": lights}
     r = ds.fit_batch([(template, images)], FREE, round_steps=4, overrides=overrides)
+    return r, sizes, truth
+
+
+def test_a_small_batchs_later_round_reuses_the_first_rounds_program(monkeypatch):
+    """Round budget 4 on the worker's 8 items twice over (padded size 16): 10 end in the
+    first round (those of 4 steps, and the 6 without a solution), 6 go on; that round
+    runs at the first round's padded size (its compiled solve again), not compacted to
+    8. The sizes are those the solves are called with (what an earlier test compiled
+    does not matter)."""
+    r, sizes, truth = fit_copies(monkeypatch, 2)
     assert r.rounds == 2 and sum(s > 4 for s in r.steps) == 6
     assert sizes == [16, 16]
     np.testing.assert_allclose(r.values[:5], truth[:5], rtol=1e-6)
@@ -108,17 +115,9 @@ def test_a_large_batchs_rounds_run_one_program_in_calls_of_one_size(monkeypatch)
     times over, round budget 4. Every call of both rounds is of one size (one compiled
     solve), the first round's 40 rows in 5 calls, the 15 still going in 2, and every item
     gets its own result back (the copies of item k recover item k's truth)."""
-    template, images, truth, lights = problem()
     copies = 5
-    images, lights = np.concatenate([images] * copies), np.concatenate([lights] * copies)
     monkeypatch.setattr(_batch, "CHUNK_ROWS", 8)
-    sizes = []
-    real = _batch._solve_jit
-    monkeypatch.setattr(
-        _batch, "_solve_jit", lambda *a, **k: sizes.append(len(a[2])) or real(*a, **k)
-    )
-    overrides = {"lights[0].position": lights}
-    r = ds.fit_batch([(template, images)], FREE, round_steps=4, overrides=overrides)
+    r, sizes, truth = fit_copies(monkeypatch, copies)
     per_call = 8 * len(jax.devices())
     going = sum(s > 4 for s in r.steps)
     assert r.rounds == 2 and going == 3 * copies
