@@ -15,7 +15,14 @@ dtype, the versions of JAX, equinox, optimistix and lineax, diffshade's own sour
 and the JAX settings that change tracing. Where an argument holds something that cannot
 be keyed faithfully (a lambda, an object of a class from outside these packages, whose
 code could change between processes), the program is not exported: it runs as an
-ordinary jitted function, as it does while no folder is enabled.
+ordinary jitted function, as it does while no folder is enabled, and as it does under
+an outer transformation (``vmap``, ``grad``: an exported call has no rules for them).
+Module-level constants read while tracing are keyed as the source has them, not as
+changed at run time.
+
+A file holds a header (the key, and the SHA-256 of what follows) and the serialized
+program; one that is not whole, not of its key, or does not run is removed and the
+program exported anew. Files are written whole or not at all.
 """
 
 from __future__ import annotations
@@ -53,6 +60,7 @@ _CONFIG = (
     "jax_debug_nans",
     "jax_debug_infs",
 )
+_ENVIRONMENT = ("EQX_ON_ERROR",)  # variables that change how equinox traces
 
 
 class _Unkeyable(Exception):
@@ -114,45 +122,50 @@ def _name_of(obj: Any) -> str:
     return f"{module}.{qualname}"
 
 
-def describe(x: Any, out: list[str]) -> None:
+def describe(x: Any, out: list[str], static: bool = False) -> None:
     """Append to ``out`` a description of ``x`` that two processes give alike exactly
-    when they would trace the same program from it: arrays by shape and dtype, all else
-    by value. Raises :class:`_Unkeyable` for what cannot be described so."""
+    when they would trace the same program from it: arrays by shape and dtype (their
+    values are the program's inputs), except in a static field (where the program holds
+    them as constants: by value too), all else by value. Raises :class:`_Unkeyable` for
+    what cannot be described so."""
     if eqx.is_array(x):
         weak = bool(getattr(x, "weak_type", False))
         out.append(f"A{tuple(x.shape)}{x.dtype}{'w' if weak else ''}")
-    elif x is None or isinstance(x, bool | int | float | complex | str | bytes):
-        out.append(f"{type(x).__name__}:{x!r}")
+        if static:
+            out.append(hashlib.sha256(np.asarray(x).tobytes()).hexdigest())
     elif isinstance(x, enum.Enum):
         out.append(f"E{_name_of(type(x))}.{x.name}")
+    elif x is None or type(x) in (bool, int, float, complex, str, bytes):
+        out.append(f"{type(x).__name__}:{x!r}")
     elif isinstance(x, tuple) and hasattr(x, "_fields"):  # a NamedTuple
         out.append(f"N{_name_of(type(x))}(")
         for value in x:
-            describe(value, out)
+            describe(value, out, static)
         out.append(")")
     elif type(x) in (tuple, list):
         out.append("(" if type(x) is tuple else "[")
         for value in x:
-            describe(value, out)
+            describe(value, out, static)
         out.append(")")
     elif type(x) is dict:
         out.append("{")
         for k in sorted(x, key=repr):
-            describe(k, out)
-            describe(x[k], out)
+            describe(k, out, static)
+            describe(x[k], out, static)
         out.append("}")
     elif type(x) in (set, frozenset):
         parts = []
         for value in x:
             one: list[str] = []
-            describe(value, one)
+            describe(value, one, static)
             parts.append(" ".join(one))
         out.append("S{" + ",".join(sorted(parts)) + "}")
     elif dataclasses.is_dataclass(x) and not isinstance(x, type):  # eqx.Module included
         out.append(f"D{_name_of(type(x))}(")
         for field in dataclasses.fields(x):
             out.append(field.name + "=")
-            describe(getattr(x, field.name, None), out)
+            inner = static or bool(field.metadata.get("static", False))
+            describe(getattr(x, field.name, None), out, inner)
         out.append(")")
     elif isinstance(x, type | types.FunctionType | types.BuiltinFunctionType):
         out.append(f"F{_name_of(x)}")
@@ -161,8 +174,12 @@ def describe(x: Any, out: list[str]) -> None:
 
 
 def _key(program: str, args: tuple) -> str:
+    """The key of ``program`` called with ``args``. Module-level constants read while
+    tracing (``_engine.SHININESS_SCAN``, ``_separable.NNLS_MAX_COLORS``, ...) are covered
+    by the source digest as written, not as changed at run time."""
     parts = [program, _environment(), jax.default_backend()]
     parts += [f"{name}={getattr(jax.config, name)!r}" for name in _CONFIG]
+    parts += [f"{name}={os.environ.get(name)!r}" for name in _ENVIRONMENT]
     describe(args, parts)
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 
@@ -185,9 +202,14 @@ def exportable(fn: Callable) -> Callable:
             return jitted(*args)
         dynamic, static = eqx.partition(args, eqx.is_array)
         leaves, treedef = jax.tree.flatten(dynamic)
+        if any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+            return jitted(*args)  # under an outer transform: exported calls do not batch
         run = _RUNS.get(key)
         if run is None and key not in _NOT_EXPORTED:
-            run = _load(key, program) or _export(key, program, fn, static, treedef, leaves)
+            results = _loaded(key, program, leaves)
+            if results is not None:
+                return results
+            run = _export(key, program, fn, static, treedef, leaves)
         if run is None:
             return jitted(*args)
         return run(*leaves)
@@ -200,17 +222,34 @@ def _path(key: str, program: str) -> Path:
     return _FOLDER / f"{program.rsplit('.', 1)[-1].strip('_')}-{key}.jaxexport"
 
 
-def _load(key: str, program: str) -> Callable | None:
+_MAGIC = b"diffshade exported program\n"
+
+
+def _loaded(key: str, program: str, leaves: list) -> Any:
+    """The results on ``leaves`` of the program of ``key`` read back (kept in
+    :data:`_RUNS` for later calls), or None where there is none to read, or what was
+    read is not whole, not of this key, or does not run: that file is removed, to be
+    exported anew. (Files start with a header: :data:`_MAGIC`, the key, and the SHA-256
+    of the serialized program.)"""
+    path = _path(key, program)
     try:
-        data = _path(key, program).read_bytes()
+        data = path.read_bytes()
     except OSError:
         return None
+    header = _MAGIC + key.encode() + b"\n"
+    payload = data[len(header) + 64 :]
+    digest = data[len(header) : len(header) + 64]
     try:
-        exported = jax.export.deserialize(bytearray(data))
-    except Exception:  # noqa: BLE001  (a truncated or foreign file: exported anew)
+        if not data.startswith(header) or digest != hashlib.sha256(payload).hexdigest().encode():
+            raise ValueError("not whole, or not of this key")
+        run = jax.jit(jax.export.deserialize(bytearray(payload)).call)
+        first = run(*leaves)
+    except Exception:  # noqa: BLE001  (a damaged or foreign file: exported anew)
+        with contextlib.suppress(OSError):
+            path.unlink()
         return None
-    run = _RUNS[key] = jax.jit(exported.call)
-    return run
+    _RUNS[key] = run
+    return first
 
 
 def _export(
@@ -225,7 +264,8 @@ def _export(
     except Exception:  # noqa: BLE001  (what jax.export cannot serialize: jitted instead)
         _NOT_EXPORTED.add(key)
         return None
-    _write(_path(key, program), data)
+    header = _MAGIC + key.encode() + b"\n" + hashlib.sha256(data).hexdigest().encode()
+    _write(_path(key, program), header + data)
     run = _RUNS[key] = jax.jit(exported.call)
     return run
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import gc
 import math
 import os
@@ -196,8 +197,10 @@ def _enable_compile_cache() -> None:
     jax.config.update("jax_compilation_cache_dir", str(cache))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    from ._export import enable  # noqa: PLC0415
+    from ._export import enable, folder  # noqa: PLC0415
 
+    if not _OWN_PROCESS:  # main() called from Python: the caller's later fits as before
+        _UNDO.append(functools.partial(enable, folder()))
     enable(cache / "exported")
 
 
@@ -653,6 +656,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 _OWN_PROCESS = False  # set by :func:`program`: the process is the command's alone
+_UNDO: list = []  # what :func:`main` undoes as it returns, when called from Python
 
 
 def program() -> int:
@@ -671,6 +675,14 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help (0) or a usage error (2, already printed)
         return int(e.code or 0)
+    try:
+        return _run(args)
+    finally:
+        while _UNDO:
+            _UNDO.pop()()
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         if getattr(args, "max_memory", None) is not None:
             from ._memory import set_max_memory  # noqa: PLC0415

@@ -5,7 +5,9 @@ structure, and a damaged file costs a new export, never a wrong result."""
 from __future__ import annotations
 
 import dataclasses
+import enum
 import functools
+import warnings
 
 import jax
 import numpy as np
@@ -13,7 +15,7 @@ import optimistix as optx
 import pytest
 
 import diffshade as ds
-from diffshade import _engine, _export
+from diffshade import _engine, _export, _params, _report
 
 FREE = "material.diffuse,material.specular,material.shininess"
 V = ds.Viewport(40, 40)
@@ -57,6 +59,20 @@ def traces(monkeypatch):
 
     monkeypatch.setattr(_engine, "separable_solve", counted)
     return count
+
+
+@pytest.fixture
+def problems(monkeypatch):
+    """The problems that the fits' separable solves are called with."""
+    seen = []
+    original = _engine._solve_separable
+
+    def recorded(problem, *args):
+        seen.append(problem)
+        return original(problem, *args)
+
+    monkeypatch.setattr(_engine, "_solve_separable", recorded)
+    return seen
 
 
 def same(a, b):
@@ -103,17 +119,54 @@ def test_a_problem_of_another_structure_gets_its_own_program(folder):
     assert few.status == "nonlinear_max_steps_reached" and few.steps == 2
 
 
-def test_a_damaged_file_is_exported_anew(folder, traces):
+@pytest.mark.parametrize("damage", ["truncated", "one byte changed", "another key's file"])
+def test_a_damaged_file_is_exported_anew(folder, traces, damage):
     first = fit()
-    for path in folder.iterdir():
-        path.write_bytes(path.read_bytes()[:100])  # as a full disk might leave it
+    solve = next(folder.glob("solve_separable-*"))
+    data = solve.read_bytes()
+    if damage == "truncated":  # as a full disk might leave it
+        solve.write_bytes(data[: len(data) // 2])
+    elif damage == "one byte changed":  # in the middle of the serialized program
+        k = len(data) // 2
+        solve.write_bytes(data[:k] + bytes([data[k] ^ 1]) + data[k + 1 :])
+    else:  # a valid file of the Phong problem, under this problem's name
+        fit("phong")
+        phong = next(p for p in folder.glob("solve_separable-*") if p != solve)
+        solve.write_bytes(phong.read_bytes())
     _export._RUNS.clear()
     before = traces[0]
     again = fit()
     assert traces[0] == before + 1  # traced and exported again
     same(again, first)
-    for path in folder.iterdir():
-        jax.export.deserialize(bytearray(path.read_bytes()))  # whole again
+    _export._RUNS.clear()
+    same(fit(), first)  # and read back whole
+    assert traces[0] == before + 1
+
+
+def test_programs_of_the_same_arguments_are_told_apart_by_name(folder, problems):
+    fit()
+    theta, problem = jax.numpy.asarray([0.5, 0.4, 0.3, 0.9, 0.8, 0.7, 25.0]), problems[-1]
+    rss = _engine._rss_jit(theta, problem)
+    summary = _report._summarize(theta, problem)
+    assert np.shape(rss) == () and isinstance(summary, _report.Summary)
+    np.testing.assert_allclose(summary.rss, rss, rtol=1e-12)
+
+
+def test_under_an_outer_transform_the_program_is_traced_in_it(folder, problems):
+    fit()  # the programs of this structure read back or exported: in _RUNS
+    problem = problems[-1]
+    thetas = jax.numpy.asarray([[0.5, 0.4, 0.3, 0.9, 0.8, 0.7, s] for s in (20.0, 25.0)])
+    batched = jax.vmap(lambda th: _engine._rss_jit(th, problem))(thetas)
+    each = [_engine._rss_jit(th, problem) for th in thetas]
+    np.testing.assert_allclose(batched, each, rtol=1e-12)
+    assert float(each[1]) < 1e-20 < float(each[0])  # the truth, and another shininess
+
+
+def test_a_solver_that_cannot_be_keyed_runs_jitted(folder):
+    r = fit(solver=ds.make_solver("adam"), max_steps=5)  # optax: closures
+    assert r.steps > 0 and np.all(np.isfinite(r.values))
+    assert not list(folder.glob("solve_separable-*"))
+    assert list(folder.glob("summarize-*"))  # its arguments hold no solver
 
 
 def test_an_unwritable_folder_leaves_the_fit_as_it_was(tmp_path, monkeypatch):
@@ -176,10 +229,40 @@ def foreign(y):
     return y
 
 
+class Kind(enum.IntEnum):
+    A = 1
+
+
+def impostor(y):
+    return y
+
+
+impostor.__module__ = "diffshade._export"  # claims a keyed package, not found there
+
+
+def test_static_fields_and_kinds_of_value_are_told_apart():
+    # A NumPy value in a static field is a constant of the program: by value.
+    with warnings.catch_warnings():  # equinox warns of arrays in static fields
+        warnings.simplefilter("ignore", UserWarning)
+        a, b, c = (ds.Viewport(np.int64(w), np.int64(h)) for w, h in [(40, 40), (20, 80), (40, 40)])
+    assert described(a) != described(b)
+    assert described(a) == described(c)
+    # A NamedTuple is not the tuple of its values; an enum is not its value.
+    param = _params.Param("material.diffuse", 3, "color")
+    assert described(param) != described(("material.diffuse", 3, "color"))
+    precision = jax.lax.Precision.HIGHEST
+    assert described(precision) != described(precision.value)
+    # JAX settings that change tracing are in the key.
+    before = _export._key("program", (1,))
+    with jax.numpy_rank_promotion("raise"):
+        assert _export._key("program", (1,)) != before
+    assert _export._key("other program", (1,)) != before
+
+
 @pytest.mark.parametrize(
     "value",
-    [lambda y: y, object(), functools.partial(np.add, 1), Foreign(), foreign],
-    ids=["lambda", "object", "partial", "foreign class", "foreign function"],
+    [lambda y: y, object(), functools.partial(np.add, 1), Foreign(), foreign, impostor, Kind.A],
+    ids=["lambda", "object", "partial", "class", "function", "impostor", "enum"],
 )
 def test_what_cannot_be_keyed_is_refused(value):
     with pytest.raises(_export._Unkeyable):

@@ -15,7 +15,7 @@ from jax.test_util import check_grads
 from scipy import stats
 
 import diffshade as ds
-from diffshade import _engine, _fit, _params, _problem, _render, _separable
+from diffshade import _engine, _export, _fit, _params, _problem, _render, _separable
 from diffshade.cli import main as cli_main
 from tests.helpers import run_cli
 
@@ -428,6 +428,7 @@ def test_fit_command(tmp_path, target, capsys):
     files = [str(tmp_path / "start.json"), str(tmp_path / "t.exr")]
     capsys.readouterr()
     assert cli_main(["fit", "--free", FREE, *files, "--solver", "gn"]) == 0
+    assert _export.folder() is None  # the caller's later fits as they were before
     table = capsys.readouterr()
     assert "material.shininess" in table.out
     assert "status successful" in table.out and "fitting" in table.err

@@ -118,9 +118,10 @@ def test_a_large_batchs_rounds_run_one_program_in_calls_of_one_size(monkeypatch)
     copies = 5
     monkeypatch.setattr(_batch, "CHUNK_ROWS", 8)
     r, sizes, truth = fit_copies(monkeypatch, copies)
-    per_call = 8 * len(jax.devices())
+    devices = len(jax.devices())  # a call is one shard of 8 rows per device
     going = sum(s > 4 for s in r.steps)
     assert r.rounds == 2 and going == 3 * copies
-    assert sizes == [per_call] * (-(-8 * copies // per_call) + -(-going // per_call))
+    calls = -(-8 * copies // (8 * devices)) + -(-going // (8 * devices))
+    assert sizes == [8] * (devices * calls)
     for k in range(copies):
         np.testing.assert_allclose(r.values[8 * k : 8 * k + 5], truth[:5], rtol=1e-6)
