@@ -266,24 +266,17 @@ def _devices(mesh: jax.sharding.Mesh | None) -> list:
     return list(np.asarray(mesh.devices).reshape(-1))
 
 
-def _run_sharded(
+def _dispatch(
     devices: list, on_device: dict, solve: Any, arrays: tuple, per_row: tuple, dtype: Any
-) -> Any:
-    """Split the batch axis into one contiguous shard per device (of all hosts), solve
-    each on its device, and gather the results on every host.
+) -> tuple[int, list]:
+    """Split the batch axis into one contiguous shard per device (of all hosts) and
+    solve each on its device, not waiting: the row count and each local device's
+    pending results, for :func:`_gather`.
 
     Each process dispatches the shards of its own devices; the calls return at once, so
     the devices work at the same time, each on its own shard, with no collective inside
     a solve (a vmapped solve's loop ends when its own shard is done). Across hosts the
     results are gathered with ``jax.experimental.multihost_utils``."""
-    return _gather(devices, _dispatch(devices, on_device, solve, arrays, per_row, dtype))
-
-
-def _dispatch(
-    devices: list, on_device: dict, solve: Any, arrays: tuple, per_row: tuple, dtype: Any
-) -> tuple[int, list]:
-    """:func:`_run_sharded`'s calls, made and not waited for: the row count and each
-    local device's pending results."""
     n = len(per_row[0])
     per = -(-n // len(devices))
     futures = []

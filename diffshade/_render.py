@@ -107,10 +107,6 @@ _MESH_CACHE: dict[tuple, tuple[Any, int]] = {}  # ``_lru.lookup``'s (fragments, 
 _MESH_CACHE_BYTES = 256 * 2**20
 
 
-def _cache_bytes() -> int:
-    return sum(entry[1] for entry in _MESH_CACHE.values())
-
-
 def _camera_key(scene: Scene) -> tuple | None:
     """What the geometry stage reads of ``scene`` (the geometry, the camera, the viewport
     and the switches that change normals or sampling), hashable; None where any of it

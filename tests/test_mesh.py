@@ -342,7 +342,8 @@ def test_mesh_fragments_are_kept_per_camera(monkeypatch):
     assert not np.array_equal(np.asarray(other.covered), np.asarray(first.covered))
     # Over the byte budget the least recently used entry goes, never the newest.
     ds.fragments(small)  # small is now the most recently used
-    monkeypatch.setattr(_render, "_MESH_CACHE_BYTES", _render._cache_bytes() - 1)
+    held = sum(size for _, size in _render._MESH_CACHE.values())
+    monkeypatch.setattr(_render, "_MESH_CACHE_BYTES", held - 1)
     third = ds.Scene(viewport=ds.Viewport(40, 40), geometry=ds.Icosphere(1.0, 1))
     ds.fragments(third)
     keys = list(_render._MESH_CACHE)
