@@ -225,6 +225,11 @@ def _path(key: str, program: str) -> Path:
 _MAGIC = b"diffshade exported program\n"
 
 
+def _header(key: str, data: bytes) -> bytes:
+    """What a file of ``key`` holding the serialized program ``data`` starts with."""
+    return _MAGIC + key.encode() + b"\n" + hashlib.sha256(data).hexdigest().encode()
+
+
 def _loaded(key: str, program: str, leaves: list) -> Any:
     """The results on ``leaves`` of the program of ``key`` read back (kept in
     :data:`_RUNS` for later calls), or None where there is none to read, or what was
@@ -236,11 +241,10 @@ def _loaded(key: str, program: str, leaves: list) -> Any:
         data = path.read_bytes()
     except OSError:
         return None
-    header = _MAGIC + key.encode() + b"\n"
-    payload = data[len(header) + 64 :]
-    digest = data[len(header) : len(header) + 64]
+    size = len(_header(key, b""))
+    header, payload = data[:size], data[size:]
     try:
-        if not data.startswith(header) or digest != hashlib.sha256(payload).hexdigest().encode():
+        if header != _header(key, payload):
             raise ValueError("not whole, or not of this key")
         run = jax.jit(jax.export.deserialize(bytearray(payload)).call)
         first = run(*leaves)
@@ -264,8 +268,7 @@ def _export(
     except Exception:  # noqa: BLE001  (what jax.export cannot serialize: jitted instead)
         _NOT_EXPORTED.add(key)
         return None
-    header = _MAGIC + key.encode() + b"\n" + hashlib.sha256(data).hexdigest().encode()
-    _write(_path(key, program), header + data)
+    _write(_path(key, program), _header(key, data) + data)
     run = _RUNS[key] = jax.jit(exported.call)
     return run
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import functools
 import gc
 import math
 import os
@@ -197,11 +196,9 @@ def _enable_compile_cache() -> None:
     jax.config.update("jax_compilation_cache_dir", str(cache))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    from ._export import enable, folder  # noqa: PLC0415
+    from ._export import enable  # noqa: PLC0415
 
-    if not _OWN_PROCESS:  # main() called from Python: the caller's later fits as before
-        _UNDO.append(functools.partial(enable, folder()))
-    enable(cache / "exported")
+    enable(cache / "exported")  # main() called from Python puts the caller's back after
 
 
 def _fit(args: argparse.Namespace) -> int:
@@ -656,7 +653,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 _OWN_PROCESS = False  # set by :func:`program`: the process is the command's alone
-_UNDO: list = []  # what :func:`main` undoes as it returns, when called from Python
 
 
 def program() -> int:
@@ -675,11 +671,15 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help (0) or a usage error (2, already printed)
         return int(e.code or 0)
+    # Called from Python, the command leaves the caller's exported programs as they were.
+    exports = sys.modules.get("diffshade._export")
+    before = exports.folder() if exports is not None else None
     try:
         return _run(args)
     finally:
-        while _UNDO:
-            _UNDO.pop()()
+        exports = sys.modules.get("diffshade._export")
+        if not _OWN_PROCESS and exports is not None:
+            exports.enable(before)
 
 
 def _run(args: argparse.Namespace) -> int:
