@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 # Each public name, by the private module that defines it.
 _MODULES: dict[str, tuple[str, ...]] = {
     "_batch": ("BatchResult", "fit_batch"),
+    "_export": ("enable_cache",),
     "_fit": ("default_solver", "fit", "make_solver", "srgb_to_linear"),
     "_geometry": ("Footprints", "Fragments", "MeshFragments"),
     "_io": (
@@ -98,6 +99,7 @@ if TYPE_CHECKING:
     __version__: str
     from ._batch import BatchResult as BatchResult
     from ._batch import fit_batch as fit_batch
+    from ._export import enable_cache as enable_cache
     from ._fit import default_solver as default_solver
     from ._fit import fit as fit
     from ._fit import make_solver as make_solver

@@ -83,6 +83,54 @@ def enable(folder: str | os.PathLike | None) -> None:
     _FOLDER = path
 
 
+def default_cache() -> Path:
+    """Where the commands (and :func:`enable_cache` without a folder) keep their caches:
+    ``$DIFFSHADE_CACHE``, else ``diffshade/jax`` under ``$XDG_CACHE_HOME`` (by default
+    ``~/.cache``)."""
+    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "diffshade"
+    return Path(os.environ.get("DIFFSHADE_CACHE", base / "jax"))
+
+
+def use_cache(folder: str | os.PathLike | None = None) -> Path | None:
+    """:func:`enable_cache` without its warning: the folder used, or None where it cannot
+    be made (nothing changed then)."""
+    cache = default_cache() if folder is None else Path(folder)
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    enable(cache / "exported")
+    return cache
+
+
+def enable_cache(folder: str | os.PathLike | None = None) -> Path | None:
+    """Keep this process's fits' programs for later processes, as the commands do: JAX's
+    persistent compilation cache in ``folder`` (every program, however fast it compiles)
+    and, in its ``exported`` subfolder, the fit's programs exported and keyed by the
+    problem's structure, so that a later process that calls it too neither traces nor
+    compiles them again for a problem of the same structure. ``folder``: default
+    ``$DIFFSHADE_CACHE``, else ``~/.cache/diffshade/jax`` (``$XDG_CACHE_HOME`` for
+    ``~/.cache``). Call it before the first fit: JAX reads its cache's folder once, at
+    its first compilation (a folder set earlier by the caller stays in use for compiled
+    code). Returns the folder, or None, with a warning, where it cannot be made (fits
+    then trace and compile as without it). The folder is only a cache: delete it at any
+    time. Like any compilation cache it is trusted code: keep it where only you write."""
+    cache = use_cache(folder)
+    if cache is None:
+        import warnings  # noqa: PLC0415
+
+        where = default_cache() if folder is None else Path(folder)
+        warnings.warn(
+            f"diffshade.enable_cache: cannot make the folder {str(where)!r}; fits will trace "
+            "and compile their programs in every process",
+            stacklevel=2,
+        )
+    return cache
+
+
 def folder() -> Path | None:
     """The folder that :func:`enable` named (None while none is)."""
     return _FOLDER

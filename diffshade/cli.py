@@ -184,21 +184,12 @@ def _start_jax(fits: bool = True) -> None:
 def _enable_compile_cache() -> None:
     """JAX's persistent compilation cache, so that a second ``diffshade`` process on the
     same problem reuses the compiled solve (every compile is cached, however short), and
-    the fit's exported programs beside it (``_export``: it skips tracing them too)."""
-    import jax  # noqa: PLC0415
+    the fit's exported programs beside it (``_export``: it skips tracing them too); none
+    where the folder cannot be made. ``main()`` called from Python puts the caller's
+    export folder back after the command."""
+    from ._export import use_cache  # noqa: PLC0415
 
-    default = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "diffshade"
-    cache = Path(os.environ.get("DIFFSHADE_CACHE", default / "jax"))
-    try:
-        cache.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return  # no writable cache: compile every time
-    jax.config.update("jax_compilation_cache_dir", str(cache))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    from ._export import enable  # noqa: PLC0415
-
-    enable(cache / "exported")  # main() called from Python puts the caller's back after
+    use_cache()
 
 
 def _fit(args: argparse.Namespace) -> int:

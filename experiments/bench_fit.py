@@ -326,7 +326,9 @@ def scene(v):
 target = np.asarray(ds.render(scene(truth)))
 start = scene(truth * factors)
 free = "material.diffuse,material.specular,material.shininess"
-if what == "fit":
+if what in ("fit", "cached"):
+    if what == "cached":
+        ds.enable_cache(sys.argv[5])
     jax.block_until_ready(jnp.zeros(1))
     t0 = time.perf_counter()
     r = ds.fit((start, target), free)
@@ -377,6 +379,8 @@ def bench_first(size: int, runs: int = 3) -> dict:
     Levenberg-Marquardt on the same residuals (``MINIMAL_LM``: the lighting of
     ``shade_samples`` on precomputed fragments, ``jacfwd``, normal equations, one
     ``lax.while_loop``): its trace and compile time; medians of ``runs`` processes each.
+    Also with ``ds.enable_cache`` (a fresh folder): the process that fills it, and the
+    median of ``runs`` later ones.
     The minimal LM closes over its fragments and target: they are constants of its
     program, and XLA folds the lighting's geometry (one residual evaluation measured
     0.07 ms so against 0.2 ms with them as arguments, as ``ds.fit`` passes them)."""
@@ -394,6 +398,19 @@ def bench_first(size: int, runs: int = 3) -> dict:
                 check=True,
             )
             out[what].append(json.loads(r.stdout.strip().splitlines()[-1]))
+    # With ``ds.enable_cache``: one process that fills a fresh cache, then ``runs`` more.
+    on = {k: v for k, v in env.items() if k != "JAX_ENABLE_COMPILATION_CACHE"}
+    with tempfile.TemporaryDirectory() as tmp:
+        cached = []
+        for _ in range(runs + 1):
+            r = subprocess.run(
+                [sys.executable, "-c", MINIMAL_LM, args[0], "cached", *args[1:], tmp],
+                capture_output=True,
+                text=True,
+                env=on,
+                check=True,
+            )
+            cached.append(json.loads(r.stdout.strip().splitlines()[-1]))
     med = lambda rows, key: float(np.median([x[key] for x in rows]))
     return {
         "minimal LM": {
@@ -405,6 +422,11 @@ def bench_first(size: int, runs: int = 3) -> dict:
         "first ds.fit": {
             "wall_seconds": med(out["fit"], "wall_seconds"),
             "compile_seconds": med(out["fit"], "compile_seconds"),
+        },
+        "first ds.fit filling ds.enable_cache": cached[0],
+        "first ds.fit, later process with ds.enable_cache": {
+            "wall_seconds": med(cached[1:], "wall_seconds"),
+            "compile_seconds": med(cached[1:], "compile_seconds"),
         },
         "runs": runs,
     }
@@ -506,6 +528,14 @@ def main() -> None:
         f", solves in {1e3 * first['minimal LM']['seconds']:.2f} ms "
         f"({first['minimal LM']['seconds'] / default['seconds']:.2f}x the default fit), "
         f"{first['minimal LM']['steps']} steps"
+    )
+    filled, later = first["first ds.fit filling ds.enable_cache"], first[
+        "first ds.fit, later process with ds.enable_cache"
+    ]
+    print(
+        f"  with ds.enable_cache(): the process that fills it {filled['wall_seconds']:.2f} s "
+        f"(compile {filled['compile_seconds']:.2f} s), later processes' first fit "
+        f"{later['wall_seconds']:.2f} s (compile {later['compile_seconds']:.2f} s)"
     )
     print(
         "  persistent compilation cache, `diffshade fit` processes: the first "

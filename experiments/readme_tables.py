@@ -165,6 +165,21 @@ def bench_forward(d: dict[str, Any]) -> str:
     )
 
 
+
+def enable_cache_text(fresh: dict) -> str:
+    """The sentence on ``ds.enable_cache`` (absent from results made before it)."""
+    later = fresh.get("first ds.fit, later process with ds.enable_cache")
+    if later is None:
+        return ""
+    filled = fresh["first ds.fit filling ds.enable_cache"]
+    return (
+        f"With `ds.enable_cache()` (what the commands do), the process that fills the cache "
+        f"takes {filled['wall_seconds']:.1f} s for its first fit, and a later Python process's "
+        f"first `ds.fit` on a problem of the same structure {later['wall_seconds']:.2f} s "
+        f"(JAX's compile events: {later['compile_seconds']:.2f} s; medians of "
+        f"{fresh['runs']}). "
+    )
+
 def bench_fit(d: dict[str, Any]) -> str:
     r = d["results"]
     base = r["diffshade default fit"]["seconds"]
@@ -252,6 +267,8 @@ def bench_fit(d: dict[str, Any]) -> str:
             f"into constants and it solves in {lm['seconds'] * 1e3:.1f} ms; `ds.fit` takes "
             "them as arguments, so that one program serves every image of the problem's "
             "structure. "
+            + enable_cache_text(fresh)
+            +
             f"`diffshade fit` compiles for {first:.1f} s in its first process, which "
             "also writes the fit's programs exported (`jax.export`, keyed by the problem's "
             "structure); the next ones read those back instead of tracing them, find their "

@@ -178,6 +178,53 @@ def test_an_unwritable_folder_leaves_the_fit_as_it_was(tmp_path, monkeypatch):
     assert fit().status == "successful"
 
 
+@pytest.fixture
+def jax_cache():
+    """JAX's compilation cache settings put back after the test (the suite's own)."""
+    names = (
+        "jax_compilation_cache_dir",
+        "jax_persistent_cache_min_compile_time_secs",
+        "jax_persistent_cache_min_entry_size_bytes",
+    )
+    before = {n: getattr(jax.config, n) for n in names}
+    yield
+    for n, v in before.items():
+        jax.config.update(n, v)
+    _export.enable(None)
+
+
+def test_enable_cache_keeps_compiled_code_and_exports_in_one_folder(
+    tmp_path, monkeypatch, jax_cache
+):
+    monkeypatch.setattr(_export, "_RUNS", {})
+    monkeypatch.setattr(_export, "_NOT_EXPORTED", set())
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    where = ds.enable_cache(tmp_path / "c")
+    assert where == tmp_path / "c"
+    assert jax.config.jax_compilation_cache_dir == str(tmp_path / "c")
+    assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0  # every program
+    assert _export.folder() == tmp_path / "c" / "exported"
+    r = fit()
+    kept = sorted(p.name.split("-")[0] for p in (tmp_path / "c" / "exported").iterdir())
+    assert kept == ["solve_separable", "summarize"] and r.status == "successful"
+    # Without a folder: the commands' ($DIFFSHADE_CACHE, else under $XDG_CACHE_HOME).
+    monkeypatch.setenv("DIFFSHADE_CACHE", str(tmp_path / "d"))
+    assert ds.enable_cache() == tmp_path / "d" and _export.folder() == tmp_path / "d" / "exported"
+    monkeypatch.delenv("DIFFSHADE_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "x"))
+    assert ds.enable_cache() == tmp_path / "x" / "diffshade" / "jax"
+
+
+def test_enable_cache_in_a_folder_that_cannot_be_made_warns_and_changes_nothing(
+    tmp_path, jax_cache
+):
+    (tmp_path / "file").write_text("")
+    dir_before = jax.config.jax_compilation_cache_dir
+    with pytest.warns(UserWarning, match="cannot make the folder .*file"):
+        assert ds.enable_cache(tmp_path / "file" / "c") is None
+    assert jax.config.jax_compilation_cache_dir == dir_before and _export.folder() is None
+
+
 def described(x):
     out: list[str] = []
     _export.describe(x, out)

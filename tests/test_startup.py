@@ -22,7 +22,7 @@ PUBLIC = """
 BatchResult BoundedLevenbergMarquardt Candidate FitResult Footprints Fragments Frustum
 GlutSphere Icosphere ImageFileError Light LightModel Material MemoryLimitError Mesh MeshData
 MeshFragments MissingImageError NESTED Ortho Perspective Scene Selection Sphere Terms
-UVSphere Vec3 View Viewport cast default_solver fit fit_batch fragments lecture_diffuse
+UVSphere Vec3 View Viewport cast default_solver enable_cache fit fit_batch fragments lecture_diffuse
 lecture_ortho lecture_scene lighting load_scene make_solver max_memory read_image
 read_image_alpha read_image_scene render save_scene scene_from_dict scene_to_dict
 select_model set_cpu_flags set_max_memory shade srgb_to_linear to_8bit write_image
