@@ -529,9 +529,10 @@ def main() -> None:
         f"({first['minimal LM']['seconds'] / default['seconds']:.2f}x the default fit), "
         f"{first['minimal LM']['steps']} steps"
     )
-    filled, later = first["first ds.fit filling ds.enable_cache"], first[
-        "first ds.fit, later process with ds.enable_cache"
-    ]
+    filled, later = (
+        first["first ds.fit filling ds.enable_cache"],
+        first["first ds.fit, later process with ds.enable_cache"],
+    )
     print(
         f"  with ds.enable_cache(): the process that fills it {filled['wall_seconds']:.2f} s "
         f"(compile {filled['compile_seconds']:.2f} s), later processes' first fit "

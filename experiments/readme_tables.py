@@ -165,7 +165,6 @@ def bench_forward(d: dict[str, Any]) -> str:
     )
 
 
-
 def enable_cache_text(fresh: dict) -> str:
     """The sentence on ``ds.enable_cache`` (absent from results made before it)."""
     later = fresh.get("first ds.fit, later process with ds.enable_cache")
@@ -179,6 +178,7 @@ def enable_cache_text(fresh: dict) -> str:
         f"(JAX's compile events: {later['compile_seconds']:.2f} s; medians of "
         f"{fresh['runs']}). "
     )
+
 
 def bench_fit(d: dict[str, Any]) -> str:
     r = d["results"]
@@ -268,8 +268,7 @@ def bench_fit(d: dict[str, Any]) -> str:
             "them as arguments, so that one program serves every image of the problem's "
             "structure. "
             + enable_cache_text(fresh)
-            +
-            f"`diffshade fit` compiles for {first:.1f} s in its first process, which "
+            + f"`diffshade fit` compiles for {first:.1f} s in its first process, which "
             "also writes the fit's programs exported (`jax.export`, keyed by the problem's "
             "structure); the next ones read those back instead of tracing them, find their "
             f"compiled code in the persistent cache (JAX's compile events: {second:.2f} s) "
