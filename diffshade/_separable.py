@@ -164,7 +164,10 @@ def _separable(u_nonlinear: jax.Array, problem: _Problem) -> tuple[jax.Array, ja
         w = v.sqrt_w**2
         y = v.target - b
         prods = [w * B[k] * B[j] for k, j in pairs] + [w * B[k] * y for k in range(K)]
-        sums = sums + jnp.sum(jnp.stack([*prods, w * y * y]), axis=1)  # (M, C): one reduction
+        # One reduction per product, not one of their stack, which XLA writes to memory
+        # first (6 x n x C numbers, and as many tangents, per step): a 128x128 separable
+        # solve in 3.3-3.6 ms instead of 3.7-3.8 (alternating runs, 2-core Xeon).
+        sums = sums + jnp.stack([jnp.sum(q, axis=0) for q in [*prods, w * y * y]])  # (M, C)
     gram = {pair: sums[m] for m, pair in enumerate(pairs)}
     # A tiny ridge keeps a color without any visible effect at 0 instead of NaN.
     top = jnp.max(jnp.stack([gram[k, k] for k in range(K)]), axis=0)
