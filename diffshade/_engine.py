@@ -422,6 +422,7 @@ class _Single:
         self.params, self.log = problem.params, problem.log
         self.scans = bool(problem.linear)
         self.dtype = problem.views[0].target.dtype
+        self.np_dtype = np.dtype(self.dtype)
         used = sum(int(np.sum(np.asarray(v.sqrt_w) > 0)) for v in problem.views)
         self._floor_rss = used * floor**2
         self._rss_at: dict[bytes, float] = {}  # the separable solves' results' sums
@@ -429,8 +430,10 @@ class _Single:
     def floor_rss(self, rows: np.ndarray) -> np.ndarray:
         return np.full(len(rows), self._floor_rss)
 
-    def _u(self, u: np.ndarray) -> jax.Array:
-        return jnp.asarray(u[0], self.dtype)
+    def _u(self, u: np.ndarray) -> np.ndarray:
+        # A host array: the jitted call transfers it itself (jnp.asarray would dispatch
+        # a conversion of its own first).
+        return np.asarray(u[0], self.np_dtype)
 
     def separable(self, rows: np.ndarray, u: np.ndarray) -> tuple:
         theta, code, steps, valid, rss = _solve_separable(
@@ -445,14 +448,14 @@ class _Single:
         return _rows(theta, code, steps)
 
     def scan(self, rows: np.ndarray, u: np.ndarray, theta: np.ndarray) -> tuple:
-        out = _shininess_scan(self.problem, self._u(u), jnp.asarray(theta[0], self.dtype))
+        out = _shininess_scan(self.problem, self._u(u), self._u(theta))
         return _rows(*out)
 
     def rss(self, rows: np.ndarray, theta: np.ndarray) -> np.ndarray:
         known = self._rss_at.get(np.asarray(theta[0]).tobytes())
         if known is not None:  # where a separable solve ended: no program of its own
             return np.array([known])
-        return np.array([_rss(jnp.asarray(theta[0], self.dtype), self.problem)])
+        return np.array([_rss(self._u(theta), self.problem)])
 
 
 def _rows(*arrays: Any) -> tuple:
@@ -466,5 +469,5 @@ def _solve(
     """The engine's phases (``_engine.drive``) for one item."""
     runner = _Single(problem, solver, max_steps, floor)
     out = drive(runner, np.asarray(u0, np.float64)[None], separable)
-    theta = jnp.asarray(out["theta"][0], problem.views[0].target.dtype)
+    theta = np.asarray(out["theta"][0], np.dtype(problem.views[0].target.dtype))
     return theta, int(out["code"][0]), int(out["steps"][0]), bool(out["fell_back"][0])

@@ -29,6 +29,7 @@ Solver failures never escape as NaN values or exceptions: solves run with
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Sequence
@@ -57,7 +58,15 @@ from ._problem import View, _Problem, _View
 from ._reduce import reduce_view
 from ._render import _camera_key
 from ._render import fragments as compute_fragments
-from ._report import FitResult, _rtol, _summarize, _target_eps, report, rounding_floor
+from ._report import (
+    FitResult,
+    _rtol,
+    _summarize,
+    _target_eps,
+    finite_max,
+    report,
+    rounding_floor,
+)
 from ._scene import Scene, cast
 from ._solver import BoundedLevenbergMarquardt
 from ._status import names as _status_names
@@ -70,7 +79,13 @@ def default_solver(dtype: Any = None) -> BoundedLevenbergMarquardt:
     """Levenberg-Marquardt with lower bounds (:class:`BoundedLevenbergMarquardt`: colors,
     attenuation, shininess and spot exponent can end exactly on 0), and tolerances that
     the precision can reach (1e-10 relative in float64, 1e-6 in float32)."""
-    if dtype is not None and jnp.dtype(dtype) == jnp.float32:
+    return _default_solver(dtype is not None and jnp.dtype(dtype) == jnp.float32)
+
+
+@functools.cache
+def _default_solver(single: bool) -> BoundedLevenbergMarquardt:
+    # One instance per precision (a solver is immutable): built once, not per fit.
+    if single:
         return BoundedLevenbergMarquardt(rtol=1e-6, atol=1e-8)
     return BoundedLevenbergMarquardt(rtol=1e-10, atol=1e-12)
 
@@ -336,8 +351,7 @@ def _quantum(image: np.ndarray, is_8bit: bool, original: Any) -> float:
         if np.issubdtype(np.asarray(original).dtype, np.floating)
         else np.finfo(np.float32).eps
     )
-    finite = np.abs(image[np.isfinite(image)])
-    return float(eps) * max(1.0, float(finite.max()) if finite.size else 1.0) / math.sqrt(12)
+    return float(eps) * max(1.0, finite_max(image)) / math.sqrt(12)
 
 
 def fit(

@@ -260,6 +260,13 @@ def uncertainty(
 RENDER_ROUNDING = 256
 
 
+def finite_max(a: np.ndarray) -> float:
+    """The largest magnitude among the finite values of ``a`` (0 if there are none),
+    without copying them out."""
+    m = np.abs(a)
+    return float(np.max(m, where=np.isfinite(m), initial=0.0))
+
+
 def rounding_floor(images: Sequence[Any], quantum: float, dtype: Any, rtol: float = 0.0) -> float:
     """The residuals' floor: the targets' quantization, or the rounding of a render in
     the targets' and the solve's precision (:data:`RENDER_ROUNDING` units in the last
@@ -271,8 +278,7 @@ def rounding_floor(images: Sequence[Any], quantum: float, dtype: Any, rtol: floa
         a = np.asarray(image)
         if np.issubdtype(a.dtype, np.floating):
             eps = max(eps, float(np.finfo(a.dtype).eps))
-            finite = np.abs(a[np.isfinite(a)])
-            top = max(top, float(finite.max()) if finite.size else 1.0)
+            top = max(top, finite_max(a))
     return max(quantum, RENDER_ROUNDING * eps * top / math.sqrt(12), rtol * top)
 
 
