@@ -13,8 +13,9 @@ marked ``# pragma: no mutate block`` build sentences, tables and JSON and are le
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import jax
@@ -46,10 +47,11 @@ class FitResult:
     it is False. ``report`` says all this in sentences. ``seconds``: the wall time of
     the solve in this call, compilation included on a first call; ``compile_seconds``:
     JAX's compile events within it (for a batch item, both its share of the batch's).
+    ``scenes`` are the views' scenes with the fitted values and ``scene`` the first of
+    them (for a batch item: no scenes, and ``scene`` is the first view's template),
+    built when first read: a caller who reads only the numbers does not wait for them.
     """
 
-    scene: Scene
-    scenes: list[Scene]
     params: dict[str, Any]
     stderr: dict[str, Any]
     components: list[str]
@@ -75,6 +77,19 @@ class FitResult:
     method: str
     seconds: float
     compile_seconds: float
+    _make_scenes: Callable[[], list[Scene]] = dataclasses.field(
+        default=list, repr=False, compare=False
+    )
+    _template: Scene | None = dataclasses.field(default=None, repr=False, compare=False)
+
+    @functools.cached_property
+    def scenes(self) -> list[Scene]:
+        return self._make_scenes()
+
+    @property
+    def scene(self) -> Scene:
+        scenes = self.scenes
+        return scenes[0] if scenes else self._template
 
     def to_json(self) -> dict:  # pragma: no mutate block
         """The ``diffshade fit --json`` object (an undetermined standard error is null)."""
@@ -422,14 +437,12 @@ def report(
                 "used), so the plain solve over all parameters finished"
             )
         th = theta[i]
-        fitted = [
-            inject_values(v.scene, params, th, jax.dtypes.canonicalize_dtype(th.dtype))
-            for v in (views if scenes else [])
-        ]
         results.append(
             FitResult(
-                scene=fitted[0] if fitted else views[0].scene,
-                scenes=fitted,
+                _make_scenes=functools.partial(
+                    _fitted_scenes, [v.scene for v in views] if scenes else [], params, th
+                ),
+                _template=views[0].scene,
                 params=by_name(params, th),
                 stderr=by_name(params, err[i]),
                 components=comp_names,
@@ -458,6 +471,13 @@ def report(
             )
         )
     return results
+
+
+def _fitted_scenes(scenes: Sequence[Scene], params: Sequence[Param], th: np.ndarray) -> list:
+    """The views' ``scenes`` with the fitted values ``th`` (:attr:`FitResult.scenes`;
+    the targets are not kept for it)."""
+    dtype = jax.dtypes.canonicalize_dtype(th.dtype)
+    return [inject_values(sc, params, th, dtype) for sc in scenes]
 
 
 def _absent(name: str) -> str:

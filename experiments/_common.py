@@ -23,8 +23,36 @@ from typing import Any
 REPO = Path(__file__).resolve().parent.parent
 
 
+def _cpu_ticks() -> tuple[int, int] | None:
+    """Linux's ticks since boot of CPU time stolen by the hypervisor (given to other
+    guests while this one wanted to run) and of the time this one wanted to run (busy
+    or stolen: all but idle), from ``/proc/stat``; or None."""
+    try:
+        first = Path("/proc/stat").read_text().splitlines()[0].split()
+    except (OSError, IndexError):
+        return None
+    if first[0] != "cpu" or len(first) < 9:
+        return None
+    ticks = [int(v) for v in first[1:9]]  # user nice system idle iowait irq softirq steal
+    return ticks[7], sum(ticks) - ticks[3] - ticks[4]
+
+
+_TICKS_AT_IMPORT = _cpu_ticks()  # a script imports this module as it starts
+
+
+def steal_fraction() -> float | None:
+    """The share of the CPU time this machine wanted since this module was imported that
+    the hypervisor gave to other guests (a shared virtual machine's figures are slow and
+    noisy where it is large), or None where Linux does not say."""
+    now = _cpu_ticks()
+    if now is None or _TICKS_AT_IMPORT is None or now[1] <= _TICKS_AT_IMPORT[1]:
+        return None
+    return (now[0] - _TICKS_AT_IMPORT[0]) / (now[1] - _TICKS_AT_IMPORT[1])
+
+
 def hardware() -> dict[str, Any]:
-    """CPU model, logical core count, machine and OS."""
+    """CPU model, logical core count, machine and OS, and the share of CPU time stolen
+    by the hypervisor while the script ran (:func:`steal_fraction`)."""
     model = platform.processor() or "unknown"
     flags: list[str] = []
     try:
@@ -43,6 +71,7 @@ def hardware() -> dict[str, Any]:
         "simd": simd,
         "machine": platform.machine(),
         "system": platform.platform(),
+        "cpu_steal": steal_fraction(),
     }
 
 

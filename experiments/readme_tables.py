@@ -82,6 +82,8 @@ def machine(data: dict[str, Any], source: str, extra: str = "") -> str:
     if hw:
         simd = ", ".join(hw.get("simd") or []) or "no AVX"
         cpu = f"{hw['cpu_model']} ({simd}), {hw['cpu_count']} cores"
+        if hw.get("cpu_steal") is not None:
+            cpu += f", {100 * hw['cpu_steal']:.0f}% of its CPU time taken by the hypervisor"
     elif data.get("cpu_model"):
         cpu = f"{data['cpu_model']} (SIMD not recorded), {data.get('cpu_count')} cores"
     else:
