@@ -277,9 +277,11 @@ RENDER_ROUNDING = 256
 
 def finite_max(a: np.ndarray) -> float:
     """The largest magnitude among the finite values of ``a`` (0 if there are none),
-    without copying them out."""
+    without copying them out: the plain maximum where it is finite (NaN and infinity
+    propagate into it otherwise), else a masked one."""
     m = np.abs(a)
-    return float(np.max(m, where=np.isfinite(m), initial=0.0))
+    top = float(np.max(m, initial=0.0))
+    return top if math.isfinite(top) else float(np.max(m, where=np.isfinite(m), initial=0.0))
 
 
 def rounding_floor(images: Sequence[Any], quantum: float, dtype: Any, rtol: float = 0.0) -> float:
