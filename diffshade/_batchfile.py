@@ -1,7 +1,8 @@
 """The output file of ``diffshade fit-batch``: JSON lines, locked while a run writes it.
 
 The first line is a header that names the run: the format, the dataset's manifest
-checksum, the free parameters, the solver, the starts and the diffshade version. Each
+checksum, the free parameters, the solver, the starts, the options that change the
+fit (``--exclude-edges``, ``--luminance``) and the diffshade version. Each
 later line is one item's result (``id`` and the fields of ``fit --json``), appended
 and flushed whole.
 
@@ -28,7 +29,11 @@ class OutputError(ValueError):
     """An output file that a run may not resume or write."""
 
 
-def header(dataset_sha256: str, free: list[str], solver: str, start: str, starts: int) -> dict:
+def header(
+    dataset_sha256: str, free: list[str], solver: str, start: str, starts: int, **options: bool
+) -> dict:
+    """The run's header; ``options`` (``exclude_edges``, ``luminance``) are named only
+    where set, so a run without them reads the same header as before they existed."""
     from . import __version__  # noqa: PLC0415
 
     return {
@@ -38,6 +43,7 @@ def header(dataset_sha256: str, free: list[str], solver: str, start: str, starts
         "solver": solver,
         "start": start,
         "starts": starts,
+        **{name: True for name, on in options.items() if on},
         "diffshade_version": __version__,
     }
 
@@ -89,8 +95,11 @@ class Output:
                 f"--out {self.path}: not a fit-batch output (its first line is not a "
                 "fit-batch header); it is left as it is: choose another file"
             )
+        # Both ways: an option named in only one of the two headers differs too.
         differ = [
-            f"{k} {found.get(k)!r} there, {v!r} here" for k, v in head.items() if found.get(k) != v
+            f"{k} {found.get(k)!r} there, {head.get(k)!r} here"
+            for k in [*head, *(k for k in found if k not in head)]
+            if found.get(k) != head.get(k)
         ]
         if differ:
             raise OutputError(

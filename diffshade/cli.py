@@ -438,6 +438,8 @@ def _fit_batch(args: argparse.Namespace) -> int:
         args.solver or "default",
         args.start,
         args.starts,
+        exclude_edges=args.exclude_edges,
+        luminance=args.luminance,
     )
     out = Output(args.out, head) if args.out else None
     if out is None:
@@ -482,6 +484,8 @@ def _fit_batch(args: argparse.Namespace) -> int:
                     ds.make_solver(args.solver) if args.solver else None,
                     overrides=overrides,
                     starts=args.starts,
+                    exclude_edges=args.exclude_edges,
+                    luminance=args.luminance,
                 )
                 share = result.seconds / len(chunk)
                 lines = []
@@ -574,16 +578,6 @@ def build_parser() -> argparse.ArgumentParser:
         "once for every view, or once per view. With --mask, the two multiply",
     )
     f.add_argument(
-        "--exclude-edges",
-        action="store_true",
-        help="leave out the pixels on the object's silhouette (ds.fit's exclude_edges)",
-    )
-    f.add_argument(
-        "--luminance",
-        action="store_true",
-        help="fit the targets' luminance, not their colors (ds.fit's luminance)",
-    )
-    f.add_argument(
         "--write-fit",
         metavar="FIT",
         help="write the fitted render (.exr or .png; with several views FIT-0, FIT-1, ...)",
@@ -628,6 +622,17 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--starts", type=count, default=1, help="starts per item (multi-start)")
     b.add_argument("--chunk", type=count, default=256, help="items per batch")
     b.set_defaults(run=_fit_batch)
+    for command in (f, b):
+        command.add_argument(
+            "--exclude-edges",
+            action="store_true",
+            help="leave out the pixels on the object's silhouette (ds.fit's exclude_edges)",
+        )
+        command.add_argument(
+            "--luminance",
+            action="store_true",
+            help="fit the targets' luminance, not their colors (ds.fit's luminance)",
+        )
     for command in (r, f, b):
         command.add_argument(
             "--max-memory",

@@ -236,3 +236,23 @@ def test_fit_batch_command_writes_json_lines_and_resumes(tmp_path, capsys):
     assert "2 already done" in capsys.readouterr().err
     again = [json.loads(line) for line in out.read_text().splitlines()[1:]]
     assert sorted(line["id"] for line in again) == sorted(truth)
+    # --exclude-edges reaches the fits (fewer pixels: other standard errors, the same
+    # values), and names itself in the header: a run without it may not resume there.
+    edges = tmp_path / "edges.jsonl"
+    assert cli_main([*cmd[:-1], str(edges), "--exclude-edges"]) == 0
+    head_e, *lines_e = [json.loads(line) for line in edges.read_text().splitlines()]
+    assert head_e["exclude_edges"] is True and "exclude_edges" not in head
+    full = {line["id"]: line for line in lines}
+    for line in lines_e:
+        err, err_full = line["stderr"]["material.shininess"], full[line["id"]]["stderr"]
+        assert line["status"] == "successful"
+        assert abs(err / err_full["material.shininess"] - 1) > 1e-4
+        np.testing.assert_allclose(
+            line["params"]["material.shininess"], truth[line["id"]]["material.shininess"], rtol=1e-4
+        )
+    capsys.readouterr()
+    assert cli_main([*cmd[:-1], str(edges)]) == 2
+    assert "exclude_edges True there, None here" in capsys.readouterr().err
+    # --luminance too: it needs mono scenes, and these are RGB.
+    assert cli_main([*cmd[:-1], str(tmp_path / "lum.jsonl"), "--luminance"]) == 2
+    assert "luminance=True fits the luminance of RGB targets" in capsys.readouterr().err
