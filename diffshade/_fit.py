@@ -326,18 +326,18 @@ def view_neighbours(scene: Scene, frags: Any) -> jax.Array:
 
 
 def _on_8bit_levels(image: np.ndarray) -> bool:
-    """Whether every value is finite and a multiple of 1/255 (``np.allclose`` with
-    ``atol=1e-6``): checked on a strided sample of about a thousand values first, where
-    a float render fails at once, then on all."""
+    """Whether every value is in [0, 1] (to 1e-5) and a multiple of 1/255 (``np.allclose``
+    with ``atol=1e-6``), as decoded 8-bit values are: checked on a strided sample of
+    about a thousand values first, where a float render fails at once, then on all."""
     flat = image.reshape(-1)
     for part in (flat[:: max(1, flat.size // 1024)], flat):
+        # The range first (NaN fails it): no value that could overflow is scaled below,
+        # and infinity minus itself is never taken.
+        if not np.all((part >= -1e-5) & (part <= 1 + 1e-5)):
+            return False
         levels = part * 255
         steps = np.round(levels)
-        # Finite first: infinity minus itself would warn (and fail the comparison anyway).
-        if not (
-            np.all(np.isfinite(levels))
-            and np.all(np.abs(levels - steps) <= 1e-6 + 1e-5 * np.abs(steps))
-        ):
+        if not np.all(np.abs(levels - steps) <= 1e-6 + 1e-5 * np.abs(steps)):
             return False
     return True
 

@@ -11,6 +11,7 @@ has collected the tests, and a process that has started XLA cannot fork safely.
 from __future__ import annotations
 
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -950,6 +951,13 @@ def test_quantum_of_a_target():
     bad[0, 0, 0] = np.nan  # not finite: not on the levels; the finite values count
     assert _fit._quantum(bad, False, bad) == pytest.approx(eps, rel=1e-12)
     assert _fit._quantum(levels[:2, :2, :3], False, levels) == pytest.approx(eps)  # 12 values
+    # Decoded 8-bit values lie in [0, 1]: whole numbers above are a float image's, and
+    # values near the largest float are checked without overflowing (no warning).
+    assert _fit._quantum(levels * 255, False, levels) == pytest.approx(eps * 255)
+    huge = np.full((40, 30, 3), 1e307)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert _fit._quantum(huge, False, huge) == pytest.approx(eps * 1e307, rel=1e-12)
 
 
 def test_at_bound():
