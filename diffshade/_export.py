@@ -170,6 +170,17 @@ def _name_of(obj: Any) -> str:
     return f"{module}.{qualname}"
 
 
+@functools.cache
+def _fields_of(cls: type) -> tuple[tuple[str, bool], ...]:
+    """A dataclass's fields: their names, and whether each is static."""
+    return tuple((f.name, bool(f.metadata.get("static", False))) for f in dataclasses.fields(cls))
+
+
+@functools.cache
+def _dtype_name(dtype: Any) -> str:
+    return str(dtype)
+
+
 def describe(x: Any, out: list[str], static: bool = False) -> None:
     """Append to ``out`` a description of ``x`` that two processes give alike exactly
     when they would trace the same program from it: arrays by shape and dtype (their
@@ -178,7 +189,7 @@ def describe(x: Any, out: list[str], static: bool = False) -> None:
     what cannot be described so."""
     if eqx.is_array(x):
         weak = bool(getattr(x, "weak_type", False))
-        out.append(f"A{tuple(x.shape)}{x.dtype}{'w' if weak else ''}")
+        out.append(f"A{tuple(x.shape)}{_dtype_name(x.dtype)}{'w' if weak else ''}")
         if static:
             out.append(hashlib.sha256(np.asarray(x).tobytes()).hexdigest())
     elif isinstance(x, enum.Enum):
@@ -210,10 +221,13 @@ def describe(x: Any, out: list[str], static: bool = False) -> None:
         out.append("S{" + ",".join(sorted(parts)) + "}")
     elif dataclasses.is_dataclass(x) and not isinstance(x, type):  # eqx.Module included
         out.append(f"D{_name_of(type(x))}(")
-        for field in dataclasses.fields(x):
-            out.append(field.name + "=")
-            inner = static or bool(field.metadata.get("static", False))
-            describe(getattr(x, field.name, None), out, inner)
+        # The fields' values from the instance's dictionary where they are there (an
+        # eqx.Module's attribute lookup is slow, and a key is made on every call).
+        values = getattr(x, "__dict__", {})
+        for name, field_static in _fields_of(type(x)):
+            out.append(name + "=")
+            value = values[name] if name in values else getattr(x, name, None)
+            describe(value, out, static or field_static)
         out.append(")")
     elif isinstance(x, type | types.FunctionType | types.BuiltinFunctionType):
         out.append(f"F{_name_of(x)}")
