@@ -102,6 +102,32 @@ def bench_diffshade(ds, target, size, repeat):
     return out
 
 
+def warm_with_cache(ds, target, size, repeat) -> dict:
+    """The default fit's warm calls with ``ds.enable_cache()`` on (its exported programs
+    found by a key per call), in a folder of its own. Run last of the in-process
+    benchmarks: JAX keeps writing its persistent cache there once it has started to."""
+    from diffshade import _export  # noqa: PLC0415
+
+    start = scene(ds, TRUTH * FACTORS, size)
+    with tempfile.TemporaryDirectory() as folder:
+        ds.enable_cache(folder)
+        try:
+            for _ in range(2):  # export, then read back
+                ds.fit((start, target), FREE)
+            walls, secs = [], []
+            for _ in range(2 * repeat):
+                t = time.perf_counter()
+                r = ds.fit((start, target), FREE)
+                walls.append(time.perf_counter() - t)
+                secs.append(r.seconds)
+        finally:
+            _export.enable(None)
+    return {
+        "call_seconds_with_cache": float(np.median(walls)),
+        "seconds_with_cache": float(np.median(secs)),
+    }
+
+
 LAMBERT_CODE = """
 import sys, time, json, numpy as np, jax
 jax.config.update("jax_enable_x64", True)
@@ -499,6 +525,7 @@ def main() -> None:
     first = bench_first(args.size)
     bounds = bench_bounds(ds, args.size, args.repeat)
     demo = bench_demo(ds, max(3, args.repeat // 3))
+    results["diffshade default fit"].update(warm_with_cache(ds, target, args.size, args.repeat))
     default = results["diffshade default fit"]
     print(
         f"fit benchmark: {args.size}x{args.size} analytic sphere, 7 free parameters, "
@@ -512,6 +539,8 @@ def main() -> None:
                 f"; the whole call {1e3 * r['call_seconds']:.2f} ms, "
                 f"{r['call_over_solve']:.2f}x its solve"
             )
+        if "call_seconds_with_cache" in r:
+            extra += f" ({1e3 * r['call_seconds_with_cache']:.2f} ms with ds.enable_cache)"
         note = ""
         if "reached_1e-6" in r and not r["reached_1e-6"]:
             note = f" (did not reach 1e-6 in 5000 steps; best {r['best_error']:.1e})"

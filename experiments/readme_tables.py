@@ -244,6 +244,12 @@ def bench_fit(d: dict[str, Any]) -> str:
             f"{default['call_seconds'] * 1e3:.1f} ms, {default['call_over_solve']:.2f}x its "
             "own solve (median over the calls; the aim: at most 2x). "
         )
+        if "call_seconds_with_cache" in default:
+            call_text += (
+                "With `ds.enable_cache()` on (its exported programs, found by a key made "
+                "from the arguments on every call), the same warm call takes "
+                f"{default['call_seconds_with_cache'] * 1e3:.1f} ms. "
+            )
 
     b = d["bounds"]
     full, diffuse = b["diffuse, specular, shininess"], b["diffuse only"]
