@@ -421,8 +421,7 @@ class _Single:
         self.problem, self.solver, self.max_steps = problem, solver, max_steps
         self.params, self.log = problem.params, problem.log
         self.scans = bool(problem.linear)
-        self.dtype = problem.views[0].target.dtype
-        self.np_dtype = np.dtype(self.dtype)
+        self.dtype = problem.views[0].target.dtype  # a NumPy dtype
         used = sum(int(np.sum(np.asarray(v.sqrt_w) > 0)) for v in problem.views)
         self._floor_rss = used * floor**2
         self._rss_at: dict[bytes, float] = {}  # the separable solves' results' sums
@@ -433,7 +432,7 @@ class _Single:
     def _u(self, u: np.ndarray) -> np.ndarray:
         # A host array: the jitted call transfers it itself (jnp.asarray would dispatch
         # a conversion of its own first).
-        return np.asarray(u[0], self.np_dtype)
+        return np.asarray(u[0], self.dtype)
 
     def separable(self, rows: np.ndarray, u: np.ndarray) -> tuple:
         theta, code, steps, valid, rss = _solve_separable(
@@ -469,5 +468,5 @@ def _solve(
     """The engine's phases (``_engine.drive``) for one item."""
     runner = _Single(problem, solver, max_steps, floor)
     out = drive(runner, np.asarray(u0, np.float64)[None], separable)
-    theta = np.asarray(out["theta"][0], np.dtype(problem.views[0].target.dtype))
+    theta = np.asarray(out["theta"][0], problem.views[0].target.dtype)
     return theta, int(out["code"][0]), int(out["steps"][0]), bool(out["fell_back"][0])

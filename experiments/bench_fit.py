@@ -70,6 +70,20 @@ class NumpyModel:
         return (np.clip(color, 0, 1) - self.y)[self.keep]
 
 
+def warm_calls(ds, start, target, kw, repeat):
+    """``2 * repeat`` warm ``ds.fit`` calls: each call's wall time and its solve's
+    (``FitResult.seconds``) from the same calls, so that the call's ratio to its solve
+    does not depend on the machine's speed changing between two loops; and the last
+    result."""
+    walls, secs = [], []
+    for _ in range(2 * repeat):
+        t = time.perf_counter()
+        r = ds.fit((start, target), FREE, **kw)
+        walls.append(time.perf_counter() - t)
+        secs.append(r.seconds)
+    return walls, secs, r
+
+
 def bench_diffshade(ds, target, size, repeat):
     start = scene(ds, TRUTH * FACTORS, size)
     out = {}
@@ -79,15 +93,7 @@ def bench_diffshade(ds, target, size, repeat):
     ):
         first = ds.fit((start, target), FREE, **kw)
         ds.fit((start, target), FREE, **kw)  # warm-up
-        # Each call's wall time and its solve's (``FitResult.seconds``), from the same
-        # calls: the call's ratio to its solve does not depend on the machine's speed
-        # changing between two loops. Medians over ``2 * repeat`` calls.
-        walls, secs = [], []
-        for _ in range(2 * repeat):
-            t = time.perf_counter()
-            r = ds.fit((start, target), FREE, **kw)
-            walls.append(time.perf_counter() - t)
-            secs.append(r.seconds)
+        walls, secs, r = warm_calls(ds, start, target, kw, repeat)
         err = float(np.max(np.abs(r.values / TRUTH - 1)))
         out[label] = {
             "seconds": float(np.median(secs)),
@@ -114,12 +120,7 @@ def warm_with_cache(ds, target, size, repeat) -> dict:
         try:
             for _ in range(2):  # export, then read back
                 ds.fit((start, target), FREE)
-            walls, secs = [], []
-            for _ in range(2 * repeat):
-                t = time.perf_counter()
-                r = ds.fit((start, target), FREE)
-                walls.append(time.perf_counter() - t)
-                secs.append(r.seconds)
+            walls, secs, _ = warm_calls(ds, start, target, {}, repeat)
         finally:
             _export.enable(None)
     return {
