@@ -45,7 +45,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from ._lru import lookup
+from ._lru import lookup, while_alive
 
 _FOLDER: Path | None = None
 _RUNS: dict[str, Callable] = {}  # key -> the exported program's jitted call, this process
@@ -347,28 +347,22 @@ _DESCRIPTIONS: dict[tuple, tuple[list[str] | str, int]] = {}
 
 
 # A fit calls several programs on one problem (the solve, the summary, the scan): each
-# module argument's split is kept while the module lives (an equinox module is frozen,
-# and the fit's are never changed in place), by its id, its weak reference removing
-# the entry when the module goes.
-_SPLITS: dict[int, tuple[weakref.ref, _Split]] = {}
+# module argument's split is kept while the module lives (``_lru.while_alive``: an
+# equinox module is frozen, and the fit's are never changed in place; a NumPy array
+# among its leaves is kept as it is, so read at its current values).
+_SPLITS: dict[tuple, tuple[weakref.ref, _Split]] = {}
 
 
 def _split(arg: Any) -> _Split:
     if not isinstance(arg, eqx.Module):
         return _Split(arg)
-    entry = _SPLITS.get(id(arg))
-    if entry is not None and entry[0]() is arg:
-        return entry[1]
-    split = _Split(arg)
-    if not any(isinstance(x, jax.core.Tracer) for x in split.arrays):
-        key = id(arg)
-
-        def gone(ref: weakref.ref, key: int = key) -> None:
-            if _SPLITS.get(key, (None,))[0] is ref:
-                del _SPLITS[key]
-
-        _SPLITS[key] = (weakref.ref(arg, gone), split)
-    return split
+    return while_alive(
+        _SPLITS,
+        arg,
+        None,
+        lambda: _Split(arg),
+        lambda split: not any(isinstance(x, jax.core.Tracer) for x in split.arrays),
+    )
 
 
 def _split_all(args: tuple) -> tuple | None:

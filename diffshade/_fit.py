@@ -44,7 +44,7 @@ import optimistix as optx
 
 from ._edges import edge_pixels
 from ._engine import _precision, _solve, to_solved
-from ._lru import lookup
+from ._lru import lookup, while_alive
 from ._memory import check as check_memory
 from ._memory import fit_bytes
 from ._params import (
@@ -177,7 +177,7 @@ def _prepare(
     each (``(B, n, c)`` with ``batch``: the image, and the weight if given, then have a
     leading batch axis); and the targets' quantization (see :func:`_quantum`). The
     target's channels are matched to the scene's by :func:`_channels`."""
-    scene = cast(view.scene, dtype)
+    scene, camera = _for_fit(view.scene, dtype)
     c = scene.shape[2]
     h, w = scene.viewport.height, scene.viewport.width
     image = np.asarray(view.image)
@@ -198,9 +198,9 @@ def _prepare(
     image = _channels(k, image, scene, quantum, luminance)
     if srgb:
         image = srgb_to_linear(image)
-    frags, nb = covered(scene)
+    frags, nb = covered(scene, camera)
     pix = np.asarray(frags.pixels)
-    target = image.reshape(*lead, -1, c)[..., pix, :]
+    target = np.take(image.reshape(*lead, -1, c), pix, axis=-2)
     weight = np.ones_like(target)
     if view.weight is not None:
         wt = np.asarray(view.weight, dtype=np.float64)
@@ -234,15 +234,67 @@ _COVERED: dict[tuple, tuple[tuple[Any, jax.Array], int]] = {}  # ``_lru.lookup``
 _COVERED_BYTES = 128 * 2**20
 
 
-def covered(scene: Scene) -> tuple[Any, jax.Array]:
+def covered(scene: Scene, camera: Any = False) -> tuple[Any, jax.Array]:
     """The compacted fragments of ``scene`` (concrete) and each covered pixel's
-    neighbours (:func:`view_neighbours`), from the cache where the camera was seen."""
+    neighbours (:func:`view_neighbours`), from the cache where the camera was seen
+    (``camera``: the scene's camera key, where known)."""
 
     def make() -> tuple[Any, jax.Array]:
         frags = compute_fragments(scene).compact()
         return frags, view_neighbours(scene, frags)
 
-    return lookup(_COVERED, _camera_key(scene), make, _COVERED_BYTES)
+    key = _camera_key(scene) if camera is False else camera
+    return lookup(_COVERED, key, make, _COVERED_BYTES)
+
+
+# What a fit makes of a view's scene before its pixels (the scene in the solve's
+# precision and its camera key; the free parameters by their names, and their starting
+# values), kept while the scene lives (``_lru.while_alive``): a loop of fits from one
+# start, or a benchmark's warm calls, makes them once (about 0.3 ms of a warm fit at
+# 128x128). Only for scenes whose leaves are all JAX arrays (immutable; a leaf put in
+# with ``eqx.tree_at`` can be a NumPy array), and for the camera key only without a
+# mesh file (a file written anew is another mesh: its time is read every fit).
+_SCENES: dict[tuple, tuple[Any, Any]] = {}
+
+
+def _kept(scene: Scene, tag: Any, make: Any) -> Any:
+    def frozen() -> bool:  # as long as the scene lives
+        return all(
+            isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer)
+            for x in jax.tree.leaves(scene)
+        )
+
+    if while_alive(_SCENES, scene, "frozen", frozen):
+        return while_alive(_SCENES, scene, tag, make)
+    return make()
+
+
+def _for_fit(scene: Scene, dtype: Any) -> tuple[Scene, Any]:
+    """``scene`` cast to ``dtype``, and its camera key (``_render._camera_key``)."""
+
+    def make() -> tuple[Scene, Any]:
+        cast_ = cast(scene, dtype)
+        return cast_, _camera_key(cast_)
+
+    if hasattr(scene.geometry, "file"):
+        cast_ = _kept(scene, ("cast", jnp.dtype(dtype)), lambda: cast(scene, dtype))
+        return cast_, _camera_key(cast_)
+    return _kept(scene, ("fit", jnp.dtype(dtype)), make)
+
+
+def _resolve(scene: Scene, free: Any) -> tuple[Param, ...]:
+    """:func:`_params.resolve`, kept for names given as a string or a tuple of them."""
+    if isinstance(free, str) or (
+        isinstance(free, tuple | list) and all(isinstance(n, str) for n in free)
+    ):
+        tag = ("resolve", free if isinstance(free, str) else tuple(free))
+        return _kept(scene, tag, lambda: resolve(scene, free))
+    return resolve(scene, free)
+
+
+def _initial(scene: Scene, params: tuple[Param, ...]) -> np.ndarray:
+    """:func:`_params.initial` (a copy: the caller may change it)."""
+    return _kept(scene, ("initial", params), lambda: initial(scene, params)).copy()
 
 
 def _is_gray(scene: Scene) -> bool:
@@ -304,13 +356,16 @@ def _prepare_view(
     scene, frags, nb, target, weight, quantum = _prepare(
         k, view, dtype, exclude_saturated, srgb, **options
     )
-    host = (np.asarray(target, dtype), np.sqrt(weight).astype(dtype))
-    target_d, sqrt_w = jax.device_put(host)  # one transfer for both
+    # Host arrays: each program's call transfers them with its other arguments, which at
+    # 128x128 costs less than a transfer of their own (about 0.6 ms of a warm fit on
+    # these machines, where each handover to JAX's runtime waits for a core to wake).
+    target_h, sqrt_w = np.asarray(target, dtype), np.sqrt(weight).astype(dtype)
+    target_h.flags.writeable = sqrt_w.flags.writeable = False
     return (
         _View(
             scene=scene,
             frags=frags,
-            target=target_d,
+            target=target_h,
             sqrt_w=sqrt_w,
             reduced=reduce_view(scene, frags, target, weight, dtype),
             nb=nb,
@@ -439,11 +494,11 @@ def fit(
         )
     dtype = jnp.result_type(float) if dtype is None else dtype
     first = views[0].scene
-    params = resolve(first, free)
+    params = _resolve(first, free)
     for k, v in enumerate(views[1:], 1):
         if v.scene.channels != first.channels:
             raise ValueError(f"views[{k}].scene.channels differs from views[0]'s")
-        resolve(v.scene, [p.name for p in params])  # the names must exist in every view
+        _resolve(v.scene, tuple(p.name for p in params))  # the names must exist in every view
     solver = default_solver(dtype) if solver is None else solver
     if not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
         raise ValueError(
@@ -469,7 +524,7 @@ def fit(
     if separable == "auto" and all(v.reduced is not None for v in problem.views):
         use_separable = False  # per vertex (see the docstring)
     quantum = max(p[1] for p in prepared)
-    start = initial(first, params)
+    start = _initial(first, params)
     u0 = to_solved(params, start[None], problem.log)[0]  # as fit_batch
     floor = rounding_floor([v.image for v in views], quantum, dtype, _rtol(solver))
     with _precision(dtype), _CompileClock() as clock:

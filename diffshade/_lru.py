@@ -1,11 +1,14 @@
 """Caches kept least recently used first out, bounded in bytes or in entries: the
 rasterized meshes by camera (``_render``), a fit's covered pixels by camera (``_fit``),
-and the jitted programs and key descriptions by argument structure (``_export``)."""
+and the jitted programs and key descriptions by argument structure (``_export``). And
+what is made of an object while it lives (:func:`while_alive`): an argument's split
+(``_export``), a scene's form for a fit (``_fit``)."""
 
 from __future__ import annotations
 
 import contextlib
 import math
+import weakref
 from collections.abc import Callable, Hashable
 from typing import Any
 
@@ -38,3 +41,30 @@ def lookup(
                 del cache[next(iter(cache))]
     cache[key] = entry
     return entry[0]
+
+
+def while_alive(
+    cache: dict,
+    obj: Any,
+    tag: Hashable,
+    make: Callable[[], Any],
+    keep: Callable[[Any], bool] = lambda value: True,
+) -> Any:
+    """``make()``'s value for ``obj`` and ``tag``, kept in ``cache`` while ``obj`` lives
+    (by its id, a weak reference removing the entry when it goes) where ``keep(value)``.
+    Only for what does not change while ``obj`` lives (an equinox module is frozen, but
+    a NumPy array among its leaves can change in place)."""
+    key = (id(obj), tag)
+    entry = cache.get(key)
+    if entry is not None and entry[0]() is obj:
+        return entry[1]
+    value = make()
+    if not keep(value):
+        return value
+
+    def gone(ref: weakref.ref, key: tuple = key) -> None:
+        if cache.get(key, (None,))[0] is ref:
+            del cache[key]
+
+    cache[key] = (weakref.ref(obj, gone), value)
+    return value

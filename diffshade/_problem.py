@@ -36,8 +36,11 @@ class View(NamedTuple):
 class _View(eqx.Module):
     scene: Scene
     frags: Fragments | MeshFragments | Footprints
-    target: jax.Array
-    sqrt_w: jax.Array
+    # The targets and the square roots of their weights over the covered pixels: host
+    # arrays (read-only) in ``ds.fit``, transferred with each program's call; device
+    # arrays in ``ds.fit_batch``.
+    target: np.ndarray | jax.Array
+    sqrt_w: np.ndarray | jax.Array
     # Each sample's neighbours (``_verdict.neighbours``), for the report's Moran sums:
     # computed once per view, not in every compiled report.
     nb: jax.Array

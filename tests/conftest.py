@@ -85,6 +85,7 @@ def _fresh_traces_under_mutmut():
         jax.clear_caches()
         _render._MESH_CACHE.clear()
         _fit._COVERED.clear()
+        _fit._SCENES.clear()
     yield
 
 

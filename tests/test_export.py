@@ -364,7 +364,7 @@ def test_a_problems_split_is_shared_by_its_programs_while_it_lives(problems):
     fit()
     problem = problems[-1]
     # The solve split the problem once; the summary found that split by the problem.
-    ref, split = _export._SPLITS[id(problem)]
+    ref, split = _export._SPLITS[id(problem), None]
     assert _export._split(problem) is split
     assert len(split.arrays) == len(jax.tree.leaves(problem))
     # Once the problem is gone, so is its split: a loop of fits keeps none of them.

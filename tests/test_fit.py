@@ -327,6 +327,44 @@ def test_fits_from_one_camera_share_the_covered_pixels(monkeypatch, target):
     assert len(_fit._COVERED) == 3  # the oldest (radius 0.8) went
 
 
+def test_a_scenes_fit_form_is_kept_while_it_lives_and_never_past_a_change(monkeypatch, target):
+    """What a fit makes of its start scene (the cast, the camera key, the parameters and
+    their starts) is made once while the scene lives, and goes with it; a scene with a
+    NumPy leaf (put in with ``eqx.tree_at``, so changeable in place) is read anew each
+    fit."""
+    import gc  # noqa: PLC0415
+
+    casts = []
+    cast = _fit.cast
+    monkeypatch.setattr(_fit, "cast", lambda *a: casts.append(1) or cast(*a))
+    start = start_from(STARTS[0])
+    first = ds.fit((start, target), FREE)
+    again = ds.fit((start, target), FREE)
+    assert len(casts) == 1
+    other = ds.fit((start_from(STARTS[0]), target), FREE)  # equal, but another scene
+    assert len(casts) == 2
+    for got in (first, again, other):
+        np.testing.assert_allclose(got.values, TRUTH, rtol=1e-7)
+    kept = [k for k in _fit._SCENES if k[0] == id(start)]
+    assert len(kept) == 4  # frozen or not, its fit form, its parameters, their starts
+    del start, first, again, other
+    gc.collect()
+    assert not [k for k in _fit._SCENES if k in kept]
+    # A NumPy radius changed in place between two fits: the second covers fewer pixels,
+    # as many as a fit from a scene made with the smaller radius.
+    radius = np.array(1.0)
+    scene = eqx.tree_at(lambda s: s.geometry.radius, lecture(), radius)
+    wide = ds.fit((scene, target), "material.diffuse")
+    radius[...] = 0.8
+    narrow = ds.fit((scene, target), "material.diffuse")
+    fresh = ds.fit(
+        (eqx.tree_at(lambda s: s.geometry.radius, lecture(), np.array(0.8)), target),
+        "material.diffuse",
+    )
+    assert narrow.residuals == fresh.residuals < wide.residuals
+    assert not [k for k in _fit._SCENES if k[0] == id(scene) and k[1] != "frozen"]
+
+
 def test_residual_gradients_in_unconstrained_space(target):
     """check_grads of the residual function (plain and separable) with respect to the
     unconstrained parameters, forward and reverse mode, float64."""
