@@ -399,7 +399,7 @@ def fit_batch(
     templates = []
     quantum = 0.0
     for k, v in enumerate(views):
-        scene, frags, nb, t, w, q = _prepare(
+        scene, frags, nb, t, w, q, _ = _prepare(
             k,
             v,
             dtype,

@@ -171,12 +171,14 @@ def _prepare(
     *,
     exclude_edges: bool = False,
     luminance: bool = False,
-) -> tuple[Scene, Any, jax.Array, np.ndarray, np.ndarray, float]:
+) -> tuple[Scene, Any, jax.Array, np.ndarray, np.ndarray, float, float | None]:
     """A view's scene (cast to ``dtype``), its compacted fragments and their neighbours
     (:func:`covered`), and the targets and weights over the covered pixels, ``(n, c)``
     each (``(B, n, c)`` with ``batch``: the image, and the weight if given, then have a
-    leading batch axis); and the targets' quantization (see :func:`_quantum`). The
-    target's channels are matched to the scene's by :func:`_channels`."""
+    leading batch axis); the targets' quantization (see :func:`_quantum`); and the
+    largest finite magnitude in a floating-point image (``_report.finite_max``, for
+    ``rounding_floor``; None for an 8-bit one). The target's channels are matched to
+    the scene's by :func:`_channels`."""
     scene, camera = _for_fit(view.scene, dtype)
     c = scene.shape[2]
     h, w = scene.viewport.height, scene.viewport.width
@@ -190,11 +192,12 @@ def _prepare(
             f"views[{k}].image: expected shape {(*lead, h, w, c)} to match the scene's viewport "
             f"and channels, got {image.shape}"
         )
-    image = image.astype(np.float64)
+    top = finite_max(image) if np.issubdtype(image.dtype, np.floating) else None
+    image = np.asarray(image, np.float64)  # never written in place below
     if is_8bit:
         image = image / 255.0
     # A batch's quantization from its first item (the items share a format).
-    quantum = _quantum(image[0] if batch else image, is_8bit, view.image)
+    quantum = _quantum(image[0] if batch else image, is_8bit, view.image, None if batch else top)
     image = _channels(k, image, scene, quantum, luminance)
     if srgb:
         image = srgb_to_linear(image)
@@ -222,7 +225,7 @@ def _prepare(
         weight[target >= 1.0 - 1e-7] = 0.0
     if exclude_edges:
         weight[..., edge_pixels(scene)[pix], :] = 0.0
-    return scene, frags, nb, target, weight, quantum
+    return scene, frags, nb, target, weight, quantum, top
 
 
 # The covered pixels' fragments and neighbours by what the geometry stage reads
@@ -352,8 +355,8 @@ def _channels(
 
 def _prepare_view(
     k: int, view: View, dtype: Any, exclude_saturated: bool, srgb: bool, **options: bool
-) -> tuple[_View, float]:
-    scene, frags, nb, target, weight, quantum = _prepare(
+) -> tuple[_View, float, float | None]:
+    scene, frags, nb, target, weight, quantum, top = _prepare(
         k, view, dtype, exclude_saturated, srgb, **options
     )
     # Host arrays: each program's call transfers them with its other arguments, which at
@@ -371,6 +374,7 @@ def _prepare_view(
             nb=nb,
         ),
         quantum,
+        top,
     )
 
 
@@ -397,8 +401,9 @@ def _on_8bit_levels(image: np.ndarray) -> bool:
     return True
 
 
-def _quantum(image: np.ndarray, is_8bit: bool, original: Any) -> float:
-    """The target's quantization noise (standard deviation of a uniform rounding error)."""
+def _quantum(image: np.ndarray, is_8bit: bool, original: Any, top: float | None = None) -> float:
+    """The target's quantization noise (standard deviation of a uniform rounding error);
+    ``top``: ``finite_max(image)``, where known."""
     if is_8bit or (image.size > 16 and _on_8bit_levels(image)):
         return 1 / 255 / math.sqrt(12)
     eps = (
@@ -406,7 +411,8 @@ def _quantum(image: np.ndarray, is_8bit: bool, original: Any) -> float:
         if np.issubdtype(np.asarray(original).dtype, np.floating)
         else np.finfo(np.float32).eps
     )
-    return float(eps) * max(1.0, finite_max(image)) / math.sqrt(12)
+    top = finite_max(image) if top is None else top
+    return float(eps) * max(1.0, top) / math.sqrt(12)
 
 
 def fit(
@@ -492,7 +498,7 @@ def fit(
             tolerance=tolerance,
             dtype=dtype,
         )
-    dtype = jnp.result_type(float) if dtype is None else dtype
+    dtype = jax.dtypes.canonicalize_dtype(float) if dtype is None else dtype
     first = views[0].scene
     params = _resolve(first, free)
     for k, v in enumerate(views[1:], 1):
@@ -526,7 +532,9 @@ def fit(
     quantum = max(p[1] for p in prepared)
     start = _initial(first, params)
     u0 = to_solved(params, start[None], problem.log)[0]  # as fit_batch
-    floor = rounding_floor([v.image for v in views], quantum, dtype, _rtol(solver))
+    floor = rounding_floor(
+        [v.image for v in views], quantum, dtype, _rtol(solver), [p[2] for p in prepared]
+    )
     with _precision(dtype), _CompileClock() as clock:
         t0 = time.perf_counter()
         theta, result, steps, fell_back = _solve(

@@ -47,6 +47,21 @@ class _View(eqx.Module):
     # The per-vertex form of the view's residuals, for the solve (``_reduce``).
     reduced: Reduced | None = None
 
+    # Initializers of their own (the fields as given): equinox then skips its check of
+    # every leaf passed for a JAX-transformed function (a walk over the whole scene and
+    # its fragments, 0.2-0.4 ms of a warm fit for these two classes).
+    def __init__(
+        self,
+        scene: Scene,
+        frags: Fragments | MeshFragments | Footprints,
+        target: np.ndarray | jax.Array,
+        sqrt_w: np.ndarray | jax.Array,
+        nb: jax.Array,
+        reduced: Reduced | None = None,
+    ) -> None:
+        self.scene, self.frags, self.target, self.sqrt_w = scene, frags, target, sqrt_w
+        self.nb, self.reduced = nb, reduced
+
 
 class _Problem(eqx.Module):
     views: tuple[_View, ...]
@@ -54,6 +69,15 @@ class _Problem(eqx.Module):
     linear: tuple[int, ...] = eqx.field(static=True)  # indices of closed-form colors
     # Bounded parameters solved as log (solvers without bounds) or as they are.
     log: bool = eqx.field(static=True, default=False)
+
+    def __init__(
+        self,
+        views: tuple[_View, ...],
+        params: tuple[Param, ...],
+        linear: tuple[int, ...],
+        log: bool = False,
+    ) -> None:
+        self.views, self.params, self.linear, self.log = views, params, linear, log
 
 
 def _model(view: _View, scene: Scene) -> tuple[jax.Array, jax.Array]:

@@ -284,18 +284,25 @@ def finite_max(a: np.ndarray) -> float:
     return top if math.isfinite(top) else float(np.max(m, where=np.isfinite(m), initial=0.0))
 
 
-def rounding_floor(images: Sequence[Any], quantum: float, dtype: Any, rtol: float = 0.0) -> float:
+def rounding_floor(
+    images: Sequence[Any],
+    quantum: float,
+    dtype: Any,
+    rtol: float = 0.0,
+    tops: Sequence[float | None] | None = None,
+) -> float:
     """The residuals' floor: the targets' quantization, or the rounding of a render in
     the targets' and the solve's precision (:data:`RENDER_ROUNDING` units in the last
     place, uniform), or what the solver's relative tolerance ``rtol`` leaves of the
-    image, whichever is largest. Residuals below it say nothing about the model."""
+    image, whichever is largest. Residuals below it say nothing about the model.
+    ``tops``: each image's :func:`finite_max`, where known."""
     eps = float(np.finfo(dtype).eps)
     top = 1.0
-    for image in images:
+    for k, image in enumerate(images):
         a = np.asarray(image)
         if np.issubdtype(a.dtype, np.floating):
             eps = max(eps, float(np.finfo(a.dtype).eps))
-            top = max(top, finite_max(a))
+            top = max(top, finite_max(a) if tops is None or tops[k] is None else tops[k])
     return max(quantum, RENDER_ROUNDING * eps * top / math.sqrt(12), rtol * top)
 
 

@@ -369,7 +369,7 @@ def test_residual_gradients_in_unconstrained_space(target):
     """check_grads of the residual function (plain and separable) with respect to the
     unconstrained parameters, forward and reverse mode, float64."""
     params = _params.resolve(lecture(), FREE)
-    view, _ = _fit._prepare_view(0, ds.View(lecture(), target), jnp.float64, True, False)
+    view, *_ = _fit._prepare_view(0, ds.View(lecture(), target), jnp.float64, True, False)
     plain = _fit._Problem(views=(view,), params=params, linear=())
     sep = _fit._Problem(views=(view,), params=params, linear=(0, 1))
     u = _problem._unconstrained(params, jnp.asarray(TRUTH * np.array(STARTS[2])))

@@ -550,7 +550,7 @@ def make_problem(
     start = scene if start is None else start
     params = _params.resolve(start, free)
     image = np.asarray(ds.render(scene)) if image is None else image
-    view, _ = _fit._prepare_view(0, ds.View(start, image, weight), dtype, True, False)
+    view, *_ = _fit._prepare_view(0, ds.View(start, image, weight), dtype, True, False)
     return _fit._Problem(views=(view,), params=params, linear=tuple(linear), log=log), image
 
 
@@ -1149,7 +1149,7 @@ def test_report_jacobian_is_jacfwd_for_every_kind_of_parameter():
             )
             for k, s in enumerate(scenes)
         ]
-        return _fit._Problem(views=tuple(v for v, _ in views), params=params, linear=())
+        return _fit._Problem(views=tuple(v[0] for v in views), params=params, linear=())
 
     @jax.jit
     def both(theta, prob):

@@ -48,7 +48,7 @@ def _view(scene, seed=0, weighted=True):
     image = np.asarray(ds.render(scene)) + rng.normal(0, 0.01, shape)
     weight = rng.uniform(0, 2, shape) * (rng.uniform(size=shape) > 0.1)
     view = ds.View(scene, image, weight if weighted else None)
-    v, _ = _prepare_view(0, view, jnp.float64, exclude_saturated=False, srgb=False)
+    v, *_ = _prepare_view(0, view, jnp.float64, exclude_saturated=False, srgb=False)
     return v
 
 
