@@ -311,13 +311,24 @@ def _rtol(solver: Any) -> float:  # pragma: no mutate block
     return float(rtol) if isinstance(rtol, int | float) else 0.0
 
 
+@functools.lru_cache(maxsize=64)
+def _layout(params: tuple[Param, ...]) -> tuple[np.ndarray, np.ndarray, list[str], list[str]]:
+    """Per fitted number of ``params``: its lower bound, where each parameter's numbers
+    start, each number's parameter and component names (the same for every fit of
+    these parameters)."""
+    lower = np.array([lower_bound(q) for q in params for _ in range(q.size)])
+    starts = np.cumsum([0] + [q.size for q in params[:-1]])
+    lower.flags.writeable = starts.flags.writeable = False
+    owners = [q.name for q in params for _ in q.components]
+    return lower, starts, owners, [c for q in params for c in q.components]
+
+
 def at_bound(params: Sequence[Param], theta: np.ndarray) -> tuple[np.ndarray, list[list[str]]]:
     """Which fitted numbers sit exactly on their lower bound (0), ``(B, p)`` for values
     ``theta`` ``(B, p)``, and per item the names of the parameters all of whose numbers
     do."""
-    lower = np.array([lower_bound(q) for q in params for _ in range(q.size)])
+    lower, starts, _, _ = _layout(tuple(params))
     on = theta <= lower
-    starts = np.cumsum([0] + [q.size for q in params[:-1]])
     whole = np.logical_and.reduceat(on, starts, axis=1)
     names = [[params[j].name for j in np.flatnonzero(row)] for row in whole]
     return on, names
@@ -381,7 +392,7 @@ def report(
         sources = ["residuals" if e >= floor else "the data's floor" for e in estimate]
     scale = np.maximum(np.abs(theta), 1e-3)
     Rs = np.asarray(summary.R, dtype=np.float64) * scale[:, None, :]
-    owners_all = [q.name for q in params for _ in q.components]
+    _, _, owners_all, comp_names = _layout(tuple(params))
     err = np.full((B, p), np.inf)
     cov = np.zeros((B, p, p))
     corr = np.repeat(np.eye(p)[None], B, axis=0)
@@ -409,15 +420,17 @@ def report(
         Vt[empty] = np.eye(k)
         owners = [owners_all[j] for j in cols]
         u = uncertainty(owners, s, Vt, scale[idx][:, cols], sigma[idx], tolerance, target_eps)
-        err[np.ix_(idx, cols)] = u["errors"]
-        cov[np.ix_(idx, cols, cols)] = u["covariance"]
-        corr[np.ix_(idx, cols, cols)] = u["correlation"]
+        if k == p and len(idx) == B:  # every item, every number (a plain ds.fit)
+            err[:], cov[:], corr[:] = u["errors"], u["covariance"], u["correlation"]
+        else:
+            err[np.ix_(idx, cols)] = u["errors"]
+            cov[np.ix_(idx, cols, cols)] = u["covariance"]
+            corr[np.ix_(idx, cols, cols)] = u["correlation"]
         rank[idx] = u["rank"]
         cond[idx] = u["condition_number"]
         for j, i in enumerate(idx):
             s_all[i] = s[j]
             undetermined[i] = u["undetermined"][j]
-    comp_names = [c for q in params for c in q.components]
     method = "separable" if separable else "plain"
     results = []
     for i in range(B):
@@ -454,7 +467,7 @@ def report(
                 _template=views[0].scene,
                 params=by_name(params, th),
                 stderr=by_name(params, err[i]),
-                components=comp_names,
+                components=list(comp_names),
                 values=th,
                 errors=err[i],
                 covariance=cov[i],
