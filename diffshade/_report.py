@@ -182,8 +182,9 @@ def summarize(theta: jax.Array, problem: _Problem, materialize: bool = True) -> 
     # 2.4-3.0 with the Jacobian formed and fused into each of its consumers.
     t = tangents(theta, problem)
     r, T = t.r, t.T
+    flag = jnp.all(problem.views[0].sqrt_w >= 0) if materialize else None
     if materialize:
-        r, T = materialized((r, T), jnp.all(problem.views[0].sqrt_w >= 0))
+        r, T = materialized((r, T), flag)
     used = jnp.concatenate([(v.sqrt_w > 0).reshape(-1) for v in problem.views])
     # A row of J holds tangents of its own channel only, so it is finite where they are.
     rows_finite = jnp.isfinite(r) & jnp.all(jnp.isfinite(T), axis=1)
@@ -200,7 +201,7 @@ def summarize(theta: jax.Array, problem: _Problem, materialize: bool = True) -> 
         z = (r[k : k + rows * c] - mean).reshape(rows, c)
         on = ok[k : k + rows * c].reshape(rows, c)
         k += rows * c
-        sums = sums + moran_sums(z, on, v.nb)
+        sums = sums + moran_sums(z, on, v.nb, flag)
     return Summary(count, jnp.sum(r * r), finite, R, sums)
 
 

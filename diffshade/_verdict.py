@@ -30,6 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._xla import materialized
+
 ALPHA = 0.01
 
 
@@ -62,31 +64,32 @@ def neighbours(pixels: Any, height: int, width: int) -> np.ndarray:
     return np.stack(out)
 
 
-def moran_sums(z: Any, used: Any, nb: Any) -> jax.Array:
+def moran_sums(z: Any, used: Any, nb: Any, flag: Any = None) -> jax.Array:
     """Moran's sums of one view's residuals: ``(n, ss, num, m, deg2)``, the samples used,
     their sum of squares, the sum of products over neighbouring pairs (right and down,
     each pair once), the number of such pairs, and the sum of the squared neighbour
     counts. ``z``: the residuals ``(n, C)`` minus their mean (any value, NaN too, where
     not used); ``used``: which count,
     ``(n, C)``; ``nb``: :func:`neighbours` (pairs are within a channel). Traceable and
-    vmappable; gathers only (no scatter per item)."""
+    vmappable; gathers only (no scatter per item). ``flag``: as for
+    ``_xla.materialized``, which then computes the masked residuals and the mask (as
+    numbers of the residuals' type, so that counts are sums of them, exact below 2^24
+    in float32) into memory once, for the six gathers to read (in ``ds.fit``'s
+    summary at 128x128, about 0.2 of its 0.5 ms of Moran sums); not under ``vmap``."""
     z = jnp.asarray(z)
     used = jnp.asarray(used, bool)
+    u = used.astype(z.dtype)
     z = jnp.where(used, z, 0)
-
+    if flag is not None:
+        z, u = materialized((z, u), flag)
     at = jnp.maximum(nb, 0)  # (4, n): right, down, left, up (clipped where outside)
-    right, down, left, up = ((nb[k] >= 0)[:, None] & used & used[at[k]] for k in range(4))
-    # Each pair once: the right and down neighbours' values only.
-    num = jnp.sum(jnp.where(right, z * z[at[0]], 0)) + jnp.sum(jnp.where(down, z * z[at[1]], 0))
-    deg = right.astype(z.dtype) + down + left + up
+    # The neighbour's mask, 0 where it is outside.
+    near = [jnp.where((nb[k] >= 0)[:, None], u[at[k]], 0) for k in range(4)]
+    right, down = u * near[0], u * near[1]  # each pair once: right and down only
+    num = jnp.sum(right * z * z[at[0]]) + jnp.sum(down * z * z[at[1]])
+    deg = near[0] + near[1] + near[2] + near[3]
     return jnp.stack(
-        [
-            jnp.sum(used).astype(z.dtype),
-            jnp.sum(z * z),
-            num,
-            (jnp.sum(right) + jnp.sum(down)).astype(z.dtype),
-            jnp.sum(jnp.where(used, deg * deg, 0)),
-        ]
+        [jnp.sum(u), jnp.sum(z * z), num, jnp.sum(right) + jnp.sum(down), jnp.sum(u * deg * deg)]
     )
 
 
