@@ -219,8 +219,9 @@ def _prepare(
             )
         weight = weight * np.broadcast_to(wt, (*lead, h, w, c)).reshape(*lead, -1, c)[..., pix, :]
     bad = ~np.isfinite(target)
-    weight[bad] = 0.0  # a NaN in the target is a pixel to ignore, never a NaN result
-    target = np.where(bad, 0.0, target)
+    if bad.any():  # a NaN in the target is a pixel to ignore, never a NaN result
+        weight[bad] = 0.0
+        target = np.where(bad, 0.0, target)
     if exclude_saturated and scene.clamp:
         weight[target >= 1.0 - 1e-7] = 0.0
     if exclude_edges:

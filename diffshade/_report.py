@@ -278,11 +278,15 @@ RENDER_ROUNDING = 256
 
 def finite_max(a: np.ndarray) -> float:
     """The largest magnitude among the finite values of ``a`` (0 if there are none),
-    without copying them out: the plain maximum where it is finite (NaN and infinity
-    propagate into it otherwise), else a masked one."""
+    without copying them out: from the plain maximum and minimum where they are finite
+    (NaN and infinity propagate into them otherwise), else a masked maximum."""
+    if a.size == 0:
+        return 0.0
+    top = float(max(np.max(a), -np.min(a), 0.0))
+    if math.isfinite(top):
+        return top
     m = np.abs(a)
-    top = float(np.max(m, initial=0.0))
-    return top if math.isfinite(top) else float(np.max(m, where=np.isfinite(m), initial=0.0))
+    return float(np.max(m, where=np.isfinite(m), initial=0.0))
 
 
 def rounding_floor(

@@ -473,3 +473,24 @@ def test_fit_command(tmp_path, target, capsys):
     assert cli_main(["fit", "--free", "material.colour", *files]) == 2
     bad = capsys.readouterr()
     assert "is not one of" in bad.err and "Traceback" not in bad.err
+
+
+def test_finite_max_is_the_largest_finite_magnitude():
+    """The images' largest finite magnitude (their quantization and rounding floor read
+    it): a negative value counts by its size, NaN and infinities never do."""
+    from diffshade._report import finite_max  # noqa: PLC0415
+
+    cases = [
+        ([0.2, -0.7, 0.5], 0.7),
+        ([0.2, 0.9, -0.5], 0.9),
+        ([np.nan, 0.3, -0.4], 0.4),
+        ([np.inf, 0.3], 0.3),
+        ([-np.inf, -0.25, np.nan], 0.25),
+        ([np.nan, np.inf], 0.0),
+        ([], 0.0),
+        ([-3.0], 3.0),
+    ]
+    for values, want in cases:
+        for dtype in (np.float32, np.float64):
+            a = np.asarray(values, dtype).reshape(-1, 1)
+            assert finite_max(a) == pytest.approx(want, rel=1e-7), (values, dtype)
