@@ -354,17 +354,23 @@ def _channels(
     return color
 
 
+HOST_TARGET_BYTES = 2**20  # see _prepare_view
+
+
 def _prepare_view(
     k: int, view: View, dtype: Any, exclude_saturated: bool, srgb: bool, **options: bool
 ) -> tuple[_View, float, float | None]:
     scene, frags, nb, target, weight, quantum, top = _prepare(
         k, view, dtype, exclude_saturated, srgb, **options
     )
-    # Host arrays: each program's call transfers them with its other arguments, which at
-    # 128x128 costs less than a transfer of their own (about 0.6 ms of a warm fit on
-    # these machines, where each handover to JAX's runtime waits for a core to wake).
+    # Small targets stay host arrays (read-only): each program's call transfers them
+    # with its other arguments, which at 128x128 costs less than a transfer of their own
+    # (about 0.6 ms of a warm fit on these machines, where each handover to JAX's
+    # runtime waits for a core to wake). Larger ones are transferred once.
     target_h, sqrt_w = np.asarray(target, dtype), np.sqrt(weight).astype(dtype)
     target_h.flags.writeable = sqrt_w.flags.writeable = False
+    if target_h.nbytes > HOST_TARGET_BYTES:
+        target_h, sqrt_w = jax.device_put((target_h, sqrt_w))
     return (
         _View(
             scene=scene,
