@@ -365,6 +365,19 @@ def test_a_scenes_fit_form_is_kept_while_it_lives_and_never_past_a_change(monkey
     assert not [k for k in _fit._SCENES if k[0] == id(scene) and k[1] != "frozen"]
 
 
+def test_targets_on_the_host_or_the_device_fit_alike(monkeypatch, target):
+    """Small targets stay host arrays (each program's call transfers them), large ones
+    are transferred once (``_fit.HOST_TARGET_BYTES``): the same fit either way."""
+    start = start_from(STARTS[1])
+    host = ds.fit((start, target), FREE)
+    monkeypatch.setattr(_fit, "HOST_TARGET_BYTES", 0)
+    device = ds.fit((start, target), FREE)
+    np.testing.assert_array_equal(device.values, host.values)
+    np.testing.assert_array_equal(device.errors, host.errors)
+    assert (device.steps, device.rms) == (host.steps, host.rms)
+    np.testing.assert_allclose(host.values, TRUTH, rtol=1e-7)
+
+
 def test_residual_gradients_in_unconstrained_space(target):
     """check_grads of the residual function (plain and separable) with respect to the
     unconstrained parameters, forward and reverse mode, float64."""
