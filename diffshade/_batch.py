@@ -398,8 +398,9 @@ def fit_batch(
     targets, weights = [], []
     templates = []
     quantum = 0.0
+    tops = []
     for k, v in enumerate(views):
-        scene, frags, nb, t, w, q, _ = _prepare(
+        scene, frags, nb, t, w, q, top = _prepare(
             k,
             v,
             dtype,
@@ -410,6 +411,7 @@ def fit_batch(
             luminance=luminance,
         )
         quantum = max(quantum, q)
+        tops.append(top)
         sqrt_w = np.sqrt(w)
         templates.append(
             _View(
@@ -476,7 +478,7 @@ def fit_batch(
             tuple(tuple(jnp.asarray(v[items], dtype) for v in vals) for vals in fixed_values),
         )
 
-    floor = rounding_floor(images, quantum, dtype, _rtol(solver))
+    floor = rounding_floor(images, quantum, dtype, _rtol(solver), tops)
     runner = _Sharded(
         params=params,
         log=problem.log,

@@ -257,7 +257,9 @@ def covered(scene: Scene, camera: Any = False) -> tuple[Any, jax.Array]:
 # start, or a benchmark's warm calls, makes them once (about 0.3 ms of a warm fit at
 # 128x128). Only for scenes whose leaves are all JAX arrays (immutable; a leaf put in
 # with ``eqx.tree_at`` can be a NumPy array), and for the camera key only without a
-# mesh file (a file written anew is another mesh: its time is read every fit).
+# mesh file (a file written anew is another mesh: its time is read every fit). As
+# elsewhere in JAX, a JAX array that shares a NumPy array's memory (``device_put`` on
+# the CPU may alias an aligned one) is taken not to change.
 _SCENES: dict[tuple, tuple[Any, Any]] = {}
 
 
@@ -274,16 +276,18 @@ def _kept(scene: Scene, tag: Any, make: Any) -> Any:
 
 
 def _for_fit(scene: Scene, dtype: Any) -> tuple[Scene, Any]:
-    """``scene`` cast to ``dtype``, and its camera key (``_render._camera_key``)."""
+    """``scene`` cast to ``dtype``, and its camera key (``_render._camera_key``), kept
+    by the precision JAX computes in (float64 asked for with x64 off is float32)."""
+    precision = jax.dtypes.canonicalize_dtype(dtype)
 
     def make() -> tuple[Scene, Any]:
         cast_ = cast(scene, dtype)
         return cast_, _camera_key(cast_)
 
     if hasattr(scene.geometry, "file"):
-        cast_ = _kept(scene, ("cast", jnp.dtype(dtype)), lambda: cast(scene, dtype))
+        cast_ = _kept(scene, ("cast", precision), lambda: cast(scene, dtype))
         return cast_, _camera_key(cast_)
-    return _kept(scene, ("fit", jnp.dtype(dtype)), make)
+    return _kept(scene, ("fit", precision), make)
 
 
 def _resolve(scene: Scene, free: Any) -> tuple[Param, ...]:
@@ -363,13 +367,15 @@ def _prepare_view(
     scene, frags, nb, target, weight, quantum, top = _prepare(
         k, view, dtype, exclude_saturated, srgb, **options
     )
-    # Small targets stay host arrays (read-only): each program's call transfers them
-    # with its other arguments, which at 128x128 costs less than a transfer of their own
-    # (about 0.6 ms of a warm fit on these machines, where each handover to JAX's
-    # runtime waits for a core to wake). Larger ones are transferred once.
-    target_h, sqrt_w = np.asarray(target, dtype), np.sqrt(weight).astype(dtype)
+    # On the CPU, small targets stay host arrays (read-only, in the precision JAX
+    # computes in): each program's call transfers them with its other arguments, which
+    # at 128x128 costs less than a transfer of their own (about 0.6 ms of a warm fit on
+    # these machines, where each handover to JAX's runtime waits for a core to wake).
+    # Larger ones, and any on an accelerator, are transferred once.
+    precision = jax.dtypes.canonicalize_dtype(dtype)
+    target_h, sqrt_w = np.asarray(target, precision), np.sqrt(weight).astype(precision)
     target_h.flags.writeable = sqrt_w.flags.writeable = False
-    if target_h.nbytes > HOST_TARGET_BYTES:
+    if target_h.nbytes > HOST_TARGET_BYTES or jax.default_backend() != "cpu":
         target_h, sqrt_w = jax.device_put((target_h, sqrt_w))
     return (
         _View(

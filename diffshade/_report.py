@@ -282,6 +282,8 @@ def finite_max(a: np.ndarray) -> float:
     (NaN and infinity propagate into them otherwise), else a masked maximum."""
     if a.size == 0:
         return 0.0
+    if a.dtype.kind in "ui":  # no infinity, and -min would wrap for unsigned values
+        return float(np.max(np.abs(a.astype(np.int64))))
     top = float(max(np.max(a), -np.min(a), 0.0))
     if math.isfinite(top):
         return top

@@ -507,3 +507,33 @@ def test_finite_max_is_the_largest_finite_magnitude():
         for dtype in (np.float32, np.float64):
             a = np.asarray(values, dtype).reshape(-1, 1)
             assert finite_max(a) == pytest.approx(want, rel=1e-7), (values, dtype)
+    assert finite_max(np.array([5, 200], np.uint8)) == 200.0
+    assert finite_max(np.array([5, -200], np.int16)) == 200.0
+
+
+def test_float64_asked_for_with_x64_off_is_float32_throughout():
+    """With x64 off, a fit asked for in float64 computes in float32 (JAX warns that it
+    truncates), its targets too: a product of two colors is undetermined at float32's
+    precision. What the fit kept of its start scene is not taken for a float64 fit once
+    x64 is on: that fit is the one from a copy of the scene."""
+    v = ds.Viewport(32, 32)
+    free = "material.diffuse,material.shininess"
+    with jax.enable_x64(False), pytest.warns(UserWarning, match="truncated to dtype float32"):
+        truth = ds.lecture_scene(geometry=ds.Sphere(), viewport=v)
+        image = np.asarray(ds.render(truth)).astype(np.float64)
+        pair = ds.fit(
+            (truth, image), "material.diffuse,lights[0].diffuse", dtype=jnp.float64, separable=False
+        )
+        m = ds.Material(diffuse=[0.4, 0.6, 0.5], specular=[0.8] * 3, shininess=20.0)
+        kept = ds.lecture_scene(geometry=ds.Sphere(), viewport=v, material=m)
+        ds.fit((kept, image), free, dtype=jnp.float64)
+        view, *_ = _fit._prepare_view(0, ds.View(kept, image), jnp.float64, True, False)
+    # The targets in float32 (their precision sets when a direction counts as singular).
+    assert view.target.dtype == view.sqrt_w.dtype == np.float32
+    assert pair.undetermined == [["material.diffuse", "lights[0].diffuse"]]
+    assert np.all(np.isinf(pair.errors))
+    image = np.asarray(ds.render(ds.lecture_scene(geometry=ds.Sphere(), viewport=v)))
+    copy = jax.tree.map(lambda x: x, kept)  # the same leaves, another scene
+    again, fresh = (ds.fit((s, image), free, dtype=jnp.float64) for s in (kept, copy))
+    assert again.rms == fresh.rms
+    np.testing.assert_array_equal(again.values, fresh.values)
