@@ -242,7 +242,10 @@ def bench_fit(d: dict[str, Any]) -> str:
             f"A whole warm `ds.fit` call (the solve, the Jacobian at the optimum and the "
             f"report; the same camera each time, whose covered pixels `ds.fit` keeps) takes "
             f"{default['call_seconds'] * 1e3:.1f} ms, {default['call_over_solve']:.2f}x its "
-            "own solve (median over the calls; the aim: at most 2x). "
+            "own solve (median over the calls; the aim: at most 2x). The solve's time "
+            "includes transferring its targets: at this size `ds.fit` keeps them on the "
+            "host, for each program's call to take with its other arguments, rather than "
+            "transfer them on their own beforehand. "
         )
         if "call_seconds_with_cache" in default:
             call_text += (
