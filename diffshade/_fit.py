@@ -67,7 +67,7 @@ from ._report import (
     report,
     rounding_floor,
 )
-from ._scene import Scene, cast
+from ._scene import Scene, _is_concrete, cast
 from ._solver import BoundedLevenbergMarquardt
 from ._status import names as _status_names
 from ._verdict import neighbours
@@ -238,16 +238,16 @@ _COVERED: dict[tuple, tuple[tuple[Any, jax.Array], int]] = {}  # ``_lru.lookup``
 _COVERED_BYTES = 128 * 2**20
 
 
-def covered(scene: Scene, camera: Any = False) -> tuple[Any, jax.Array]:
+def covered(scene: Scene, camera: tuple | None = None) -> tuple[Any, jax.Array]:
     """The compacted fragments of ``scene`` (concrete) and each covered pixel's
     neighbours (:func:`view_neighbours`), from the cache where the camera was seen
-    (``camera``: the scene's camera key, where known)."""
+    (``camera``: the scene's camera key, where already made)."""
 
     def make() -> tuple[Any, jax.Array]:
         frags = compute_fragments(scene).compact()
         return frags, view_neighbours(scene, frags)
 
-    key = _camera_key(scene) if camera is False else camera
+    key = _camera_key(scene) if camera is None else camera
     return lookup(_COVERED, key, make, _COVERED_BYTES)
 
 
@@ -265,10 +265,7 @@ _SCENES: dict[tuple, tuple[Any, Any]] = {}
 
 def _kept(scene: Scene, tag: Any, make: Any) -> Any:
     def frozen() -> bool:  # as long as the scene lives
-        return all(
-            isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer)
-            for x in jax.tree.leaves(scene)
-        )
+        return all(isinstance(x, jax.Array) and _is_concrete(x) for x in jax.tree.leaves(scene))
 
     if while_alive(_SCENES, scene, "frozen", frozen):
         return while_alive(_SCENES, scene, tag, make)

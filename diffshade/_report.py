@@ -183,7 +183,7 @@ def summarize(theta: jax.Array, problem: _Problem, materialize: bool = True) -> 
     t = tangents(theta, problem)
     r, T = t.r, t.T
     flag = jnp.all(problem.views[0].sqrt_w >= 0) if materialize else None
-    if materialize:
+    if flag is not None:
         r, T = materialized((r, T), flag)
     used = jnp.concatenate([(v.sqrt_w > 0).reshape(-1) for v in problem.views])
     # A row of J holds tangents of its own channel only, so it is finite where they are.
@@ -302,14 +302,15 @@ def rounding_floor(
     the targets' and the solve's precision (:data:`RENDER_ROUNDING` units in the last
     place, uniform), or what the solver's relative tolerance ``rtol`` leaves of the
     image, whichever is largest. Residuals below it say nothing about the model.
-    ``tops``: each image's :func:`finite_max`, where known."""
+    ``tops``: each image's :func:`finite_max` where already found (None for an image
+    that is not floating-point)."""
     eps = float(np.finfo(dtype).eps)
     top = 1.0
     for k, image in enumerate(images):
         a = np.asarray(image)
         if np.issubdtype(a.dtype, np.floating):
             eps = max(eps, float(np.finfo(a.dtype).eps))
-            top = max(top, finite_max(a) if tops is None or tops[k] is None else tops[k])
+            top = max(top, finite_max(a) if tops is None else tops[k])
     return max(quantum, RENDER_ROUNDING * eps * top / math.sqrt(12), rtol * top)
 
 
