@@ -391,7 +391,7 @@ def _prepare_view(
 def view_neighbours(scene: Scene, frags: Any) -> jax.Array:
     """Each covered pixel's neighbours in the view (for the report's Moran sums)."""
     vp = scene.viewport
-    return jnp.asarray(neighbours(frags.pixels, vp.height, vp.width))
+    return jax.device_put(neighbours(frags.pixels, vp.height, vp.width))  # compiles nothing
 
 
 def _on_8bit_levels(image: np.ndarray) -> bool:

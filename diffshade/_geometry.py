@@ -52,18 +52,23 @@ class _PixelSet(eqx.Module):
         pixels = keep if self.pixels is None else np.asarray(self.pixels)[keep]
 
         out = eqx.tree_at(
-            lambda f: f.pixels, self, jnp.asarray(pixels, jnp.int32), is_leaf=lambda x: x is None
+            lambda f: f.pixels,
+            self,
+            jax.device_put(np.asarray(pixels, np.int32)),
+            is_leaf=lambda x: x is None,
         )
         return out.take(keep, host=True)
 
     def take(self, index: np.ndarray, host: bool = False) -> Self:
         """The samples at ``index`` (a constant index array): traceable, or with ``host``
-        gathered on the host (concrete values: one copy each, no eager device gathers)."""
+        gathered on the host (concrete values: one copy each, no eager device gathers;
+        put back with ``jax.device_put``, which compiles nothing, where ``jnp.asarray``
+        compiles a small program per shape and dtype: about 20 ms each in a first fit)."""
         out = self
         for name in self.per_pixel:
             if host:
                 value = jax.tree.map(
-                    lambda a: jnp.asarray(np.asarray(a)[index]), getattr(self, name)
+                    lambda a: jax.device_put(np.asarray(a)[index]), getattr(self, name)
                 )
             else:
                 value = jax.tree.map(lambda a: a[index], getattr(self, name))

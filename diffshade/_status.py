@@ -18,10 +18,23 @@ class RESULTS(optx.RESULTS):  # pyright: ignore
 
 def codes(result: Any) -> Any:
     """The integer code of ``result`` (an optimistix or diffshade result, traced or not)
-    in :data:`RESULTS`: what a vmapped solve hands back per item."""
-    if not isinstance(result, RESULTS.successful.__class__) or result._enumeration is not RESULTS:
+    in :data:`RESULTS`: what a vmapped solve hands back per item. A result of an
+    enumeration whose codes RESULTS keeps as they are (optimistix's: RESULTS only adds
+    cases after them) is its own code; equinox's promotion would make the table of
+    offsets an array eagerly, compiling a program of its own in the first fit."""
+    item = RESULTS.successful.__class__
+    if not (isinstance(result, item) and _same_codes(result._enumeration)):
         result = RESULTS.promote(result)
     return result._value
+
+
+@functools.cache
+def _same_codes(enumeration: type) -> bool:
+    """Whether RESULTS gives each case of ``enumeration`` the code it has there."""
+    if enumeration is RESULTS:
+        return True
+    offsets = RESULTS._base_offsets.get(enumeration)
+    return offsets is not None and np.array_equal(offsets, np.arange(len(offsets)))
 
 
 @functools.cache

@@ -537,3 +537,24 @@ def test_float64_asked_for_with_x64_off_is_float32_throughout():
     again, fresh = (ds.fit((s, image), free, dtype=jnp.float64) for s in (kept, copy))
     assert again.rms == fresh.rms
     np.testing.assert_array_equal(again.values, fresh.values)
+
+
+def test_status_codes_are_those_of_equinox_promotion():
+    """``_status.codes`` takes an optimistix or lineax result's own code where RESULTS
+    keeps it (no eager promotion in a first fit): the same code, dtype and name as
+    equinox's ``promote``, traced as well as concrete."""
+    import lineax as lx
+
+    from diffshade import _status
+
+    for enumeration in (optx.RESULTS, lx.RESULTS):
+        for name, item in enumeration._name_to_item.items():
+            code = _status.codes(item)
+            promoted = _status.RESULTS.promote(item)._value
+            assert int(code) == int(promoted), name
+            assert np.asarray(code).dtype == np.asarray(promoted).dtype
+            assert _status.status_name(item) == name
+            # Traced: the item's code chosen in the program.
+            pick = jax.jit(lambda i, item=item, e=enumeration: _status.codes(type(item)(i, e)))
+            assert int(pick(item._value)) == int(promoted)
+    assert _status.status_name(_status.RESULTS.no_information) == "no_information"
