@@ -74,6 +74,8 @@ def _float(x: Any) -> Any:
 def _color(x: Any) -> Any:
     x = _float(x)
     if isinstance(x, jax.Array) and x.shape == (3,):
+        if _is_concrete(x):  # on the host: jnp would compile programs for it (once each)
+            return jax.device_put(np.append(np.asarray(x), 1).astype(x.dtype))
         x = jnp.concatenate([x, jnp.ones((1,), x.dtype)])
     return x
 
@@ -524,8 +526,9 @@ def _material_to(m: Material, channels: str, owner: str) -> Material:
 
 
 def _light_to(light: Light, index: int, channels: str) -> Light:
-    white = jnp.ones((4,), light.ambient.dtype)
-    black = jnp.array([0.0, 0.0, 0.0, 1.0], light.ambient.dtype)
+    # Made on the host and put on the device: jnp.ones and jnp.array compile programs.
+    white = jax.device_put(np.ones(4, light.ambient.dtype))
+    black = jax.device_put(np.array([0.0, 0.0, 0.0, 1.0], light.ambient.dtype))
     owner = f"lights[{index}]"
     default = white if index == 0 else black
     values = {

@@ -153,25 +153,26 @@ def test_unknown_names_and_private_modules():
         exec("from diffshade import rendr", {})  # noqa: S102
 
 
-def test_a_first_fit_lowers_only_its_three_programs():
-    """A fresh process's first fit lowers the ray cast, the solve and the summary, and no
-    small program besides (``jnp.asarray`` of a host array, or equinox's promotion of a
-    result, compiles one per shape and dtype: about 20 ms each). Lowering happens before
-    any compilation cache is read, so it is counted whether or not the suite's cache
-    holds the programs."""
+def test_a_first_render_and_fit_lower_only_their_four_programs():
+    """A fresh process that makes its scenes, renders one and fits another lowers the
+    render, the ray cast, the solve and the summary, and no small program besides
+    (``jnp.ones``, ``jnp.asarray`` of a host array or equinox's promotion of a result,
+    run eagerly, each compile a program per shape and dtype: about 20 ms apiece).
+    Lowering happens before any compilation cache is read, so it is counted whether or
+    not the suite's cache holds the programs."""
     code = """
 import numpy as np, jax
 jax.config.update("jax_enable_x64", True)
-import diffshade as ds
 from jax import monitoring
-m = ds.Material(diffuse=(0.6, 0.4, 0.3), specular=(0.8, 0.7, 0.9), shininess=25.0)
-scene = ds.lecture_scene(geometry=ds.Sphere(), viewport=ds.Viewport(37, 29), material=m)
-target = np.asarray(ds.render(scene))
 lowered = []
 def listen(event, seconds, **kw):
     if event == "/jax/core/compile/jaxpr_to_mlir_module_duration":
         lowered.append(str(kw.get("fun_name")))
 monitoring.register_event_duration_secs_listener(listen)
+import diffshade as ds
+m = ds.Material(diffuse=(0.6, 0.4, 0.3), specular=(0.8, 0.7, 0.9), shininess=25.0)
+scene = ds.lecture_scene(geometry=ds.Sphere(), viewport=ds.Viewport(37, 29), material=m)
+target = np.asarray(ds.render(scene))
 start = ds.lecture_scene(geometry=ds.Sphere(), viewport=ds.Viewport(37, 29))
 r = ds.fit((start, target), "material.diffuse,material.specular,material.shininess")
 result = [lowered, float(np.max(np.abs(r.values[:3] / np.array([0.6, 0.4, 0.3]) - 1)))]
@@ -179,5 +180,5 @@ result = [lowered, float(np.max(np.abs(r.values[:3] / np.array([0.6, 0.4, 0.3]) 
     out = _loaded_after(code)
     lowered, error = out["result"]
     assert error < 1e-6
-    assert len(lowered) == 3, lowered
-    assert "sphere_fragments" in lowered[0], lowered
+    assert len(lowered) == 4, lowered
+    assert "render" in lowered[0] and "sphere_fragments" in lowered[1], lowered
