@@ -314,28 +314,49 @@ def mesh_fragments(scene: Scene) -> Fragments | MeshFragments:
     vertex normals, renormalized to their interpolated length (unit for unit vertex
     normals, so a scaled modelview without GL_NORMALIZE shortens them as it does for
     the analytic sphere).
-    """
-    from ._raster import rasterize  # noqa: PLC0415
 
+    One compiled program (the mesh's arrays its arguments): run op by op, as it was for
+    a concrete scene, its operations compiled 57 small programs in a fresh process,
+    2.4 s of a first fit on the GLUT sphere.
+    """
     mesh = scene.geometry.mesh()  # type: ignore[attr-defined]
-    scene = jax.lax.stop_gradient(scene)
-    dtype = scene.dtype
-    mv = scene.modelview.astype(dtype)
-    v = Vec3.of(jnp.asarray(mesh.vertices.T, dtype))
-    P = apply3(mv[:3, :3], v) + Vec3(mv[0, 3], mv[1, 3], mv[2, 3])
-    n = eye_normals(scene, Vec3.of(jnp.asarray(mesh.normals.T, dtype)))
-    window, inv_w = window_coordinates(scene, P)
-    if not isinstance(window, jax.core.Tracer) and not bool(jnp.all(inv_w > 0)):
+    frags, in_front = _mesh_stage(scene, mesh.vertices, mesh.normals, mesh.triangles)
+    if not isinstance(in_front, jax.core.Tracer) and not bool(in_front):
         raise ValueError(
             "Scene.geometry: part of the mesh is at or behind the eye plane (w <= 0), "
             "which this rasterizer does not clip; move it in front of the camera"
         )
+    return frags
+
+
+@eqx.filter_jit
+def _mesh_stage(
+    scene: Scene, vertices: Any, normals: Any, triangles: Any
+) -> tuple[Fragments | MeshFragments, Array]:
+    """:func:`mesh_fragments`, and whether every vertex is in front of the eye (where
+    one is not, nothing is rasterized: the caller raises)."""
+    from ._raster import rasterize  # noqa: PLC0415
+
+    scene = jax.lax.stop_gradient(scene)
+    dtype = scene.dtype
+    mv = scene.modelview.astype(dtype)
+    v = Vec3.of(jnp.asarray(vertices, dtype).T)
+    P = apply3(mv[:3, :3], v) + Vec3(mv[0, 3], mv[1, 3], mv[2, 3])
+    n = eye_normals(scene, Vec3.of(jnp.asarray(normals, dtype).T))
+    window, inv_w = window_coordinates(scene, P)
+    in_front = jnp.all(inv_w > 0)
     vp = scene.viewport
     npix = vp.width * vp.height
-    triangles = np.asarray(mesh.triangles)
 
-    def host(window: np.ndarray, inv_w: np.ndarray) -> tuple[np.ndarray, ...]:
-        tri, w, back = rasterize(window, inv_w, triangles, vp.width, vp.height)
+    def host(window: Any, inv_w: Any, triangles: Any) -> tuple:
+        window, inv_w = np.asarray(window), np.asarray(inv_w)
+        if not np.all(inv_w > 0):  # not rasterized: the caller raises
+            return (
+                np.full(npix, -1, np.int32),
+                np.zeros((npix, 3), np.dtype(dtype)),
+                np.zeros(npix, bool),
+            )
+        tri, w, back = rasterize(window, inv_w, np.asarray(triangles), vp.width, vp.height)
         return tri, w.astype(np.dtype(dtype)), back
 
     shapes = (
@@ -343,13 +364,15 @@ def mesh_fragments(scene: Scene) -> Fragments | MeshFragments:
         jax.ShapeDtypeStruct((npix, 3), dtype),
         jax.ShapeDtypeStruct((npix,), jnp.bool_),
     )
-    tri, w, back = jax.pure_callback(host, shapes, window, inv_w, vmap_method="sequential")
+    tri, w, back = jax.pure_callback(
+        host, shapes, window, inv_w, triangles, vmap_method="sequential"
+    )
     covered = tri >= 0
     corners = jnp.asarray(triangles)[jnp.where(covered, tri, 0)]
     vertex = (corners[:, 0], corners[:, 1], corners[:, 2])
     weight = (w[:, 0], w[:, 1], w[:, 2])
     if scene.shade_model != "phong":
-        return MeshFragments(
+        frags = MeshFragments(
             position=P,
             normal=n,
             vertex=vertex,
@@ -360,6 +383,7 @@ def mesh_fragments(scene: Scene) -> Fragments | MeshFragments:
             height=vp.height,
             width=vp.width,
         )
+        return frags, in_front
 
     def interpolate(a: Array) -> Array:
         return sum(wk * a[vk] for wk, vk in zip(weight, vertex, strict=True))
@@ -367,7 +391,7 @@ def mesh_fragments(scene: Scene) -> Fragments | MeshFragments:
     Pp = Vec3(*(interpolate(c) for c in P))
     length = interpolate(jnp.sqrt(dot(n, n)))
     npix_n = normalize(Vec3(*(interpolate(c) for c in n))).scale(length)
-    return Fragments(
+    frags = Fragments(
         position=Pp,
         normal=npix_n,
         back=back,
@@ -376,3 +400,4 @@ def mesh_fragments(scene: Scene) -> Fragments | MeshFragments:
         height=vp.height,
         width=vp.width,
     )
+    return frags, in_front

@@ -349,3 +349,24 @@ def test_mesh_fragments_are_kept_per_camera(monkeypatch):
     keys = list(_render._MESH_CACHE)
     assert len(keys) < 3 and keys[-1] == _render._camera_key(third)
     assert _render._camera_key(moved) not in keys
+
+
+@pytest.mark.optimized  # XLA's fusion as users run it
+@pytest.mark.parametrize("shade_model", ["smooth", "phong"])
+def test_mesh_fragments_are_those_a_render_traces(shade_model):
+    """``ds.fragments`` of a concrete mesh scene is one compiled program, so its samples
+    are bit for bit those that a render (which traces the stage inside its own program)
+    shades: run op by op they differed by up to 2e-5 in the float32 barycentric weights
+    under a perspective camera, where XLA's fused window arithmetic rounds otherwise."""
+    s = ds.lecture_scene(
+        geometry=ds.Icosphere(0.8, 2),
+        viewport=ds.Viewport(41, 37),
+        shade_model=shade_model,
+        projection=ds.Perspective(40.0, 1.0, 1.0, 10.0),
+        modelview=np.array([[1, 0, 0, 0.1], [0, 1, 0, 0], [0, 0, 1, -4.0], [0, 0, 0, 1]]),
+    )
+    alone = ds.fragments(s)
+    traced = eqx.filter_jit(lambda t: ds.fragments(t))(s)
+    assert type(alone) is type(traced)
+    for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(traced), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

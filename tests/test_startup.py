@@ -153,14 +153,20 @@ def test_unknown_names_and_private_modules():
         exec("from diffshade import rendr", {})  # noqa: S102
 
 
-def test_a_first_render_and_fit_lower_only_their_four_programs():
+# A fit's own programs: the render, the ray cast or the mesh's rasterization, and the
+# solves and summaries (made by ``_export.exportable``, traced as ``flat``).
+OWN_PROGRAMS = ("_render", "sphere_fragments", "_mesh_stage", "flat")
+
+
+@pytest.mark.parametrize("geometry", ["Sphere", "GlutSphere"])
+def test_a_first_render_and_fit_lower_only_their_own_programs(geometry):
     """A fresh process that makes its scenes, renders one and fits another lowers the
-    render, the ray cast, the solve and the summary, and no small program besides
-    (``jnp.ones``, ``jnp.asarray`` of a host array or equinox's promotion of a result,
-    run eagerly, each compile a program per shape and dtype: about 20 ms apiece).
-    Lowering happens before any compilation cache is read, so it is counted whether or
-    not the suite's cache holds the programs."""
-    code = """
+    render, the geometry stage, the solve and the summary, and no small program besides
+    (``jnp.ones``, ``jnp.asarray`` of a host array, equinox's promotion of a result, or
+    the mesh's transforms run op by op each compile a program per shape and dtype:
+    about 20-40 ms apiece). Lowering happens before any compilation cache is read, so
+    it is counted whether or not the suite's cache holds the programs."""
+    code = f"""
 import numpy as np, jax
 jax.config.update("jax_enable_x64", True)
 from jax import monitoring
@@ -171,14 +177,16 @@ def listen(event, seconds, **kw):
 monitoring.register_event_duration_secs_listener(listen)
 import diffshade as ds
 m = ds.Material(diffuse=(0.6, 0.4, 0.3), specular=(0.8, 0.7, 0.9), shininess=25.0)
-scene = ds.lecture_scene(geometry=ds.Sphere(), viewport=ds.Viewport(37, 29), material=m)
+scene = ds.lecture_scene(geometry=ds.{geometry}(), viewport=ds.Viewport(37, 29), material=m)
 target = np.asarray(ds.render(scene))
-start = ds.lecture_scene(geometry=ds.Sphere(), viewport=ds.Viewport(37, 29))
+start = ds.lecture_scene(geometry=ds.{geometry}(), viewport=ds.Viewport(37, 29))
 r = ds.fit((start, target), "material.diffuse,material.specular,material.shininess")
 result = [lowered, float(np.max(np.abs(r.values[:3] / np.array([0.6, 0.4, 0.3]) - 1)))]
 """
     out = _loaded_after(code)
     lowered, error = out["result"]
     assert error < 1e-6
-    assert len(lowered) == 4, lowered
-    assert "render" in lowered[0] and "sphere_fragments" in lowered[1], lowered
+    assert all(any(own in name for own in OWN_PROGRAMS) for name in lowered), lowered
+    if geometry == "Sphere":
+        assert len(lowered) == 4, lowered
+        assert "render" in lowered[0] and "sphere_fragments" in lowered[1], lowered
