@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._scene import Scene, cast
+from ._scene import Scene, cast, on_host
 
 BOUNDARY_OFFSET = 1e-3
 
@@ -170,7 +170,8 @@ def get(scene: Scene, p: Param) -> jax.Array:
 def put(scene: Scene, p: Param, value: jax.Array) -> Scene:
     """``scene`` with ``p`` set to ``value`` (alpha and w kept)."""
     owner, key = _owner(scene, p.name)
-    new = _with_numbers(p, getattr(owner(scene), key), value)
+    leaf = getattr(owner(scene), key)
+    new = on_host(lambda xp, a, v: _with_numbers(p, a, v, xp), leaf, value)
     return eqx.tree_at(lambda s: getattr(owner(s), key), scene, new)
 
 
@@ -178,7 +179,7 @@ def put_number(scene: Scene, name: str, value: float) -> Scene:
     """``scene`` with parameter ``name`` set to one number (every channel of a color,
     alpha kept)."""
     p = param(scene, name)
-    return put(scene, p, jnp.full((p.size,), value, scene.dtype))
+    return put(scene, p, np.full((p.size,), value, scene.dtype))
 
 
 def names_from_where(scene: Scene, where: Callable[[Scene], Any]) -> list[str]:

@@ -60,6 +60,16 @@ def _is_concrete(x: Any) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
+def on_host(fn: Any, *leaves: Any) -> Any:
+    """``fn(xp, *leaves)`` computed with NumPy on the host and put on the device where
+    every leaf is concrete (a ``jnp`` operation run eagerly compiles a small program of
+    its own, per shape and dtype: 10-40 ms each the first time in a process); with
+    ``jnp`` where one is traced."""
+    if all(_is_concrete(x) for x in leaves):
+        return jax.device_put(fn(np, *(np.asarray(x) for x in leaves)))
+    return fn(jnp, *leaves)
+
+
 def _float(x: Any) -> Any:
     """Convert to a float array; leave floating JAX arrays (and tracers) as they are."""
     if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating):

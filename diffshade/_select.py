@@ -101,7 +101,7 @@ from ._fit import _as_views, _quantum, default_solver, fit
 from ._params import START_VALUES, get_leaf, parse, put_number, resolve, start_value
 from ._problem import View
 from ._report import FitResult, _rtol, rounding_floor
-from ._scene import Light, Scene
+from ._scene import Light, Scene, on_host
 
 CRITERIA = ("bic", "aic")
 
@@ -304,25 +304,35 @@ def switch_off(scene: Scene, terms: Sequence[str]) -> Scene:
             raise ValueError(f"{t!r} is not a term; terms are {', '.join(TERMS)}")
         if m.group(2) is None:
             leaf = getattr(scene.material, t)
-            value = leaf.at[:3].set(0.0) if leaf.ndim == 1 and leaf.shape[0] >= 3 else leaf * 0
+            value = on_host(_without_color, leaf)
             scene = eqx.tree_at(lambda s, t=t: getattr(s.material, t), scene, value)
             continue
         i, what = int(m.group(2)), m.group(3)
         light = scene.lights[i]
         if what == "attenuation":
-            kc = light.constant_attenuation
-            kc = jnp.where(kc > 0, kc, jnp.ones_like(kc))
-            zero = jnp.zeros_like(light.linear_attenuation)
+            kc = on_host(
+                lambda xp, k: xp.where(k > 0, k, xp.ones_like(k)), light.constant_attenuation
+            )
+            zero = on_host(lambda xp, k: xp.zeros_like(k), light.linear_attenuation)
             new = _rebuild_light(
                 light, constant_attenuation=kc, linear_attenuation=zero, quadratic_attenuation=zero
             )
         else:
             new = _rebuild_light(
-                light, spot_cutoff=180.0, spot_exponent=jnp.zeros_like(light.spot_exponent)
+                light,
+                spot_cutoff=180.0,
+                spot_exponent=on_host(lambda xp, e: xp.zeros_like(e), light.spot_exponent),
             )
         lights = tuple(new if j == i else x for j, x in enumerate(scene.lights))
         scene = eqx.tree_at(lambda s: s.lights, scene, lights)
     return scene
+
+
+def _without_color(xp: Any, leaf: Any) -> Any:
+    """A material color switched off: RGB 0 (alpha kept), or a gray 0."""
+    if leaf.ndim == 1 and leaf.shape[0] >= 3:
+        return xp.concatenate([xp.zeros_like(leaf[:3]), leaf[3:]])
+    return leaf * 0
 
 
 def with_starts(scene: Scene, free: Sequence[str], start: str = "scene") -> Scene:

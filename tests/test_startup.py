@@ -158,8 +158,16 @@ def test_unknown_names_and_private_modules():
 OWN_PROGRAMS = ("_render", "sphere_fragments", "_mesh_stage", "flat")
 
 
-@pytest.mark.parametrize("geometry", ["Sphere", "GlutSphere"])
-def test_a_first_render_and_fit_lower_only_their_own_programs(geometry):
+@pytest.mark.parametrize(
+    "geometry, call",
+    [
+        ("Sphere", "ds.fit((start, target), FREE)"),
+        ("GlutSphere", "ds.fit((start, target), FREE)"),
+        ("Sphere", "ds.select_model((start, target))"),
+    ],
+    ids=["sphere", "mesh", "select_model"],
+)
+def test_a_first_render_and_fit_lower_only_their_own_programs(geometry, call):
     """A fresh process that makes its scenes, renders one and fits another lowers the
     render, the geometry stage, the solve and the summary, and no small program besides
     (``jnp.ones``, ``jnp.asarray`` of a host array, equinox's promotion of a result, or
@@ -180,13 +188,17 @@ m = ds.Material(diffuse=(0.6, 0.4, 0.3), specular=(0.8, 0.7, 0.9), shininess=25.
 scene = ds.lecture_scene(geometry=ds.{geometry}(), viewport=ds.Viewport(37, 29), material=m)
 target = np.asarray(ds.render(scene))
 start = ds.lecture_scene(geometry=ds.{geometry}(), viewport=ds.Viewport(37, 29))
-r = ds.fit((start, target), "material.diffuse,material.specular,material.shininess")
-result = [lowered, float(np.max(np.abs(r.values[:3] / np.array([0.6, 0.4, 0.3]) - 1)))]
+FREE = "material.diffuse,material.specular,material.shininess"
+r = {call}
+if hasattr(r, "scores"):  # a selection: its chosen fit's rms
+    result = [lowered, r.fit.rms]
+else:
+    result = [lowered, float(np.max(np.abs(r.values[:3] / np.array([0.6, 0.4, 0.3]) - 1)))]
 """
     out = _loaded_after(code)
     lowered, error = out["result"]
     assert error < 1e-6
     assert all(any(own in name for own in OWN_PROGRAMS) for name in lowered), lowered
-    if geometry == "Sphere":
+    if geometry == "Sphere" and "fit" in call:
         assert len(lowered) == 4, lowered
         assert "render" in lowered[0] and "sphere_fragments" in lowered[1], lowered
