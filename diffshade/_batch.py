@@ -183,7 +183,7 @@ def _solve_items(batch, arrays, u0, *, solver, max_steps, budget, separable, pla
     traced number (one program for every round), others as their ``max_steps``."""
     solver_arrays, solver_static = eqx.partition(solver, eqx.is_array)
     if isinstance(solver, BoundedLevenbergMarquardt):
-        steps, budget = max_steps, jnp.asarray(budget, jnp.int32)
+        steps, budget = max_steps, np.asarray(budget, np.int32)  # an argument: no program
     else:
         steps, budget = budget, None
     return _solve_jit(
@@ -284,8 +284,12 @@ def _dispatch(
         if device.process_index != jax.process_index():
             continue
         rows = np.arange(k * per, (k + 1) * per) % n  # the last shard wraps around
-        args = jax.device_put(jax.tree.map(lambda a, rows=rows: a[rows], arrays), device)
-        host = tuple(jax.device_put(jnp.asarray(a[rows], dtype), device) for a in per_row)
+        # One shard of all rows (one device) takes the arrays as they are: gathering them
+        # eagerly would compile small programs of its own, and copy them.
+        whole = per == n and k == 0
+        shard = arrays if whole else jax.tree.map(lambda a, rows=rows: a[rows], arrays)
+        args = jax.device_put(shard, device)
+        host = tuple(jax.device_put(np.asarray(a[rows], dtype), device) for a in per_row)
         futures.append((k, solve(on_device[device], args, host)))
     return n, futures
 

@@ -154,8 +154,9 @@ def test_unknown_names_and_private_modules():
 
 
 # A fit's own programs: the render, the ray cast or the mesh's rasterization, and the
-# solves and summaries (made by ``_export.exportable``, traced as ``flat``).
-OWN_PROGRAMS = ("_render", "sphere_fragments", "_mesh_stage", "flat")
+# solves and summaries (made by ``_export.exportable``, traced as ``flat``; a batch's
+# are ``_solve_items_impl``, ``_rss_items`` and ``_summarize_items``).
+OWN_PROGRAMS = ("_render", "sphere_fragments", "_mesh_stage", "flat", "_items")
 
 
 @pytest.mark.parametrize(
@@ -164,8 +165,9 @@ OWN_PROGRAMS = ("_render", "sphere_fragments", "_mesh_stage", "flat")
         ("Sphere", "ds.fit((start, target), FREE)"),
         ("GlutSphere", "ds.fit((start, target), FREE)"),
         ("Sphere", "ds.select_model((start, target))"),
+        ("Sphere", "ds.fit_batch([(start, np.stack([target] * 3))], FREE.split(','))"),
     ],
-    ids=["sphere", "mesh", "select_model"],
+    ids=["sphere", "mesh", "select_model", "fit_batch"],
 )
 def test_a_first_render_and_fit_lower_only_their_own_programs(geometry, call):
     """A fresh process that makes its scenes, renders one and fits another lowers the
@@ -192,6 +194,8 @@ FREE = "material.diffuse,material.specular,material.shininess"
 r = {call}
 if hasattr(r, "scores"):  # a selection: its chosen fit's rms
     result = [lowered, r.fit.rms]
+elif np.ndim(r.values) == 2:  # a batch: its worst item
+    result = [lowered, float(np.max(np.abs(r.values[:, :3] / np.array([0.6, 0.4, 0.3]) - 1)))]
 else:
     result = [lowered, float(np.max(np.abs(r.values[:3] / np.array([0.6, 0.4, 0.3]) - 1)))]
 """
@@ -199,6 +203,6 @@ else:
     lowered, error = out["result"]
     assert error < 1e-6
     assert all(any(own in name for own in OWN_PROGRAMS) for name in lowered), lowered
-    if geometry == "Sphere" and "fit" in call:
+    if geometry == "Sphere" and call.startswith("ds.fit(("):
         assert len(lowered) == 4, lowered
         assert "render" in lowered[0] and "sphere_fragments" in lowered[1], lowered
