@@ -158,8 +158,8 @@ class Footprints(eqx.Module):
         samples = self.samples.take(index, host=True)
         return Footprints(
             samples=samples,
-            covered=jnp.asarray(np.asarray(self.covered)[keep]),
-            pixels=jnp.asarray(pixels, jnp.int32),
+            covered=jax.device_put(np.asarray(self.covered)[keep]),
+            pixels=jax.device_put(np.asarray(pixels, np.int32)),
             height=self.height,
             width=self.width,
             per=self.per,

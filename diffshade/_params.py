@@ -164,7 +164,7 @@ def _with_numbers(p: Param, leaf: Any, value: Any, xp: Any = jnp) -> Any:
 
 def get(scene: Scene, p: Param) -> jax.Array:
     """The fitted numbers of ``p`` in ``scene``: RGB of a color, xyz of a position."""
-    return _numbers(p, get_leaf(scene, p.name))
+    return on_host(lambda xp, a: _numbers(p, a, xp), get_leaf(scene, p.name))
 
 
 def put(scene: Scene, p: Param, value: jax.Array) -> Scene:

@@ -131,7 +131,9 @@ def reduce_view(
     q = np.zeros((c, k))
     for ch, (R, v) in enumerate(zip(rows, rhs, strict=True)):
         P[ch, : len(R)], q[ch, : len(v)] = R, v
-    return Reduced(P=jnp.asarray(P, dtype), q=jnp.asarray(q, dtype), seen=jnp.asarray(seen))
+    # Put on the device as they are: jnp.asarray would compile a program per shape.
+    put = jax.device_put
+    return Reduced(P=put(np.asarray(P, dtype)), q=put(np.asarray(q, dtype)), seen=put(seen))
 
 
 def _factor(G: np.ndarray) -> tuple[np.ndarray, Any] | None:

@@ -78,7 +78,9 @@ def _float(x: Any) -> Any:
         a = np.asarray(x, dtype=float)
     except (TypeError, ValueError):
         return x  # reported by the owner's check, with the field's name
-    return jnp.asarray(a, dtype=jnp.result_type(float))
+    # On the host, then put on the device: jnp.asarray would compile a conversion per
+    # shape where JAX's default float is float32 (x64 off).
+    return jax.device_put(a.astype(jax.dtypes.canonicalize_dtype(float)))
 
 
 def _color(x: Any) -> Any:

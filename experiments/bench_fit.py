@@ -363,6 +363,14 @@ if what in ("fit", "cached"):
     print(json.dumps({"wall_seconds": wall, "compile_seconds": r.compile_seconds,
                       "steps": r.steps, "error": float(np.max(np.abs(r.values / truth - 1)))}))
     raise SystemExit
+if what == "demo":  # the demo's fit: the lecture's GLUT sphere, smooth, 500x500
+    material = ds.Material(diffuse=(0.7, 0.35, 0.6), specular=(0.6, 0.8, 1.3), shininess=40.0)
+    image = np.asarray(ds.render(ds.lecture_scene()))
+    jax.block_until_ready(jnp.zeros(1))
+    t0 = time.perf_counter()
+    r = ds.fit((ds.lecture_scene(material=material), image), free)
+    print(json.dumps({"wall_seconds": time.perf_counter() - t0, "steps": r.steps}))
+    raise SystemExit
 frags = ds.fragments(start).compact()
 y = jnp.asarray(target.reshape(-1, 3)[np.asarray(frags.pixels)])
 w = (y < 1 - 1e-7).astype(y.dtype)
@@ -406,7 +414,8 @@ def bench_first(size: int, runs: int = 3) -> dict:
     Levenberg-Marquardt on the same residuals (``MINIMAL_LM``: the lighting of
     ``shade_samples`` on precomputed fragments, ``jacfwd``, normal equations, one
     ``lax.while_loop``): its trace and compile time; medians of ``runs`` processes each.
-    Also with ``ds.enable_cache`` (a fresh folder): the process that fills it, and the
+    Also the demo's first fit (``"demo"``: the GLUT sphere at 500x500, per vertex), and
+    with ``ds.enable_cache`` (a fresh folder): the process that fills it, and the
     median of ``runs`` later ones.
     The minimal LM closes over its fragments and target: they are constants of its
     program, and XLA folds the lighting's geometry (one residual evaluation measured
@@ -414,9 +423,9 @@ def bench_first(size: int, runs: int = 3) -> dict:
     env = dict(os.environ, JAX_ENABLE_COMPILATION_CACHE="false")
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     args = [str(size), json.dumps(TRUTH.tolist()), json.dumps(FACTORS.tolist())]
-    out: dict = {"lm": [], "fit": []}
+    out: dict = {"lm": [], "fit": [], "demo": []}
     for _ in range(runs):
-        for what in ("lm", "fit"):
+        for what in ("lm", "fit", "demo"):
             r = subprocess.run(
                 [sys.executable, "-c", MINIMAL_LM, args[0], what, *args[1:]],
                 capture_output=True,
@@ -449,6 +458,10 @@ def bench_first(size: int, runs: int = 3) -> dict:
         "first ds.fit": {
             "wall_seconds": med(out["fit"], "wall_seconds"),
             "compile_seconds": med(out["fit"], "compile_seconds"),
+        },
+        "first demo fit": {
+            "wall_seconds": med(out["demo"], "wall_seconds"),
+            "steps": out["demo"][0]["steps"],
         },
         "first ds.fit filling ds.enable_cache": cached[0],
         "first ds.fit, later process with ds.enable_cache": {
@@ -557,7 +570,8 @@ def main() -> None:
         f"({first['first ds.fit']['wall_seconds'] / first['minimal LM']['compile_seconds']:.1f}x)"
         f", solves in {1e3 * first['minimal LM']['seconds']:.2f} ms "
         f"({first['minimal LM']['seconds'] / default['seconds']:.2f}x the default fit), "
-        f"{first['minimal LM']['steps']} steps"
+        f"{first['minimal LM']['steps']} steps; the demo's first fit (GLUT sphere, 500x500) "
+        f"{first['first demo fit']['wall_seconds']:.2f} s"
     )
     filled, later = (
         first["first ds.fit filling ds.enable_cache"],

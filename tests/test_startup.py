@@ -160,16 +160,17 @@ OWN_PROGRAMS = ("_render", "sphere_fragments", "_mesh_stage", "flat", "_items")
 
 
 @pytest.mark.parametrize(
-    "geometry, call",
+    "geometry, call, x64",
     [
-        ("Sphere", "ds.fit((start, target), FREE)"),
-        ("GlutSphere", "ds.fit((start, target), FREE)"),
-        ("Sphere", "ds.select_model((start, target))"),
-        ("Sphere", "ds.fit_batch([(start, np.stack([target] * 3))], FREE.split(','))"),
+        ("Sphere", "ds.fit((start, target), FREE)", True),
+        ("Sphere", "ds.fit((start, target), FREE)", False),
+        ("GlutSphere", "ds.fit((start, target), FREE)", True),
+        ("Sphere", "ds.select_model((start, target))", True),
+        ("Sphere", "ds.fit_batch([(start, np.stack([target] * 3))], FREE.split(','))", True),
     ],
-    ids=["sphere", "mesh", "select_model", "fit_batch"],
+    ids=["sphere", "sphere-float32", "mesh", "select_model", "fit_batch"],
 )
-def test_a_first_render_and_fit_lower_only_their_own_programs(geometry, call):
+def test_a_first_render_and_fit_lower_only_their_own_programs(geometry, call, x64):
     """A fresh process that makes its scenes, renders one and fits another lowers the
     render, the geometry stage, the solve and the summary, and no small program besides
     (``jnp.ones``, ``jnp.asarray`` of a host array, equinox's promotion of a result, or
@@ -178,7 +179,7 @@ def test_a_first_render_and_fit_lower_only_their_own_programs(geometry, call):
     it is counted whether or not the suite's cache holds the programs."""
     code = f"""
 import numpy as np, jax
-jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_enable_x64", {x64})
 from jax import monitoring
 lowered = []
 def listen(event, seconds, **kw):
@@ -201,7 +202,7 @@ else:
 """
     out = _loaded_after(code)
     lowered, error = out["result"]
-    assert error < 1e-6
+    assert error < (1e-6 if x64 else 1e-4)
     assert all(any(own in name for own in OWN_PROGRAMS) for name in lowered), lowered
     if geometry == "Sphere" and call.startswith("ds.fit(("):
         assert len(lowered) == 4, lowered
