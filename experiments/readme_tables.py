@@ -167,6 +167,17 @@ def bench_forward(d: dict[str, Any]) -> str:
     )
 
 
+def demo_first_text(fresh: dict) -> str:
+    """The sentence on the demo's first fit (absent from results made before it)."""
+    demo = fresh.get("first demo fit")
+    if demo is None:
+        return ""
+    return (
+        "The demo's first fit (the GLUT sphere, smooth, 500x500, fitted per vertex) takes "
+        f"{demo['wall_seconds']:.1f} s in a fresh process, {demo['steps']} steps. "
+    )
+
+
 def enable_cache_text(fresh: dict) -> str:
     """The sentence on ``ds.enable_cache`` (absent from results made before it)."""
     later = fresh.get("first ds.fit, later process with ds.enable_cache")
@@ -280,6 +291,7 @@ def bench_fit(d: dict[str, Any]) -> str:
             f"into constants and it solves in {lm['seconds'] * 1e3:.1f} ms; `ds.fit` takes "
             "them as arguments, so that one program serves every image of the problem's "
             "structure. "
+            + demo_first_text(fresh)
             + enable_cache_text(fresh)
             + f"`diffshade fit` compiles for {first:.1f} s in its first process, which "
             "also writes the fit's programs exported (`jax.export`, keyed by the problem's "
