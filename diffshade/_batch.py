@@ -183,7 +183,9 @@ def _solve_items(batch, arrays, u0, *, solver, max_steps, budget, separable, pla
     traced number (one program for every round), others as their ``max_steps``."""
     solver_arrays, solver_static = eqx.partition(solver, eqx.is_array)
     if isinstance(solver, BoundedLevenbergMarquardt):
-        steps, budget = max_steps, np.asarray(budget, np.int32)  # an argument: no program
+        # Put on the device (no program, unlike jnp.asarray): the concurrent shard
+        # solves take device arrays, not host ones (see ``arrays_for``).
+        steps, budget = max_steps, jax.device_put(np.asarray(budget, np.int32))
     else:
         steps, budget = budget, None
     return _solve_jit(

@@ -8,6 +8,7 @@ pass through ``stop_gradient``, so their gradients are zero (finite), never NaN.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, ClassVar, Self
 
@@ -19,7 +20,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._camera import eye_rays, mirrors
 from ._safe import Vec3, dot, normalize
-from ._scene import Ortho, Scene, Sphere
+from ._scene import LightModel, Material, Ortho, Scene, Sphere, cast
 
 
 def _place(frags: Any, values: Array, background: Array) -> Array:
@@ -306,6 +307,24 @@ def window_coordinates(scene: Scene, P: Vec3) -> tuple[Array, Array]:
     return jnp.stack([x, y, z], -1), inv_w
 
 
+@functools.cache
+def _plain_lighting(dtype: Any) -> tuple[LightModel, Material]:
+    # Concrete even when first asked inside a transformation (cached for every later one).
+    with jax.ensure_compile_time_eval():
+        return cast(LightModel(), dtype), cast(Material(), dtype)
+
+
+def _without_lighting(scene: Scene) -> Scene:
+    """``scene`` with no lights and a default light model and material (in its dtype),
+    for the compiled geometry stage, which reads none of them: scenes that differ only
+    in their lighting (a model selection's candidates, a spot cone on or off) then share
+    one compiled ray cast instead of each compiling its own."""
+    light_model, material = _plain_lighting(jnp.dtype(scene.dtype))
+    return eqx.tree_at(
+        lambda s: (s.lights, s.light_model, s.material), scene, ((), light_model, material)
+    )
+
+
 def mesh_fragments(scene: Scene) -> Fragments | MeshFragments:
     """Rasterize the scene's mesh (OpenGL's rules, see ``_raster``) once.
 
@@ -320,8 +339,13 @@ def mesh_fragments(scene: Scene) -> Fragments | MeshFragments:
     2.4 s of a first fit on the GLUT sphere.
     """
     mesh = scene.geometry.mesh()  # type: ignore[attr-defined]
-    frags, in_front = _mesh_stage(scene, mesh.vertices, mesh.normals, mesh.triangles)
-    if not isinstance(in_front, jax.core.Tracer) and not bool(in_front):
+    # Concrete, nothing is rasterized where a vertex is behind the eye (the caller
+    # raises); traced (a render), the stage rasterizes whatever it gets, as it did.
+    concrete = not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(scene))
+    frags, in_front = _mesh_stage(
+        _without_lighting(scene), mesh.vertices, mesh.normals, mesh.triangles, concrete
+    )
+    if concrete and not bool(in_front):
         raise ValueError(
             "Scene.geometry: part of the mesh is at or behind the eye plane (w <= 0), "
             "which this rasterizer does not clip; move it in front of the camera"
@@ -331,10 +355,10 @@ def mesh_fragments(scene: Scene) -> Fragments | MeshFragments:
 
 @eqx.filter_jit
 def _mesh_stage(
-    scene: Scene, vertices: Any, normals: Any, triangles: Any
+    scene: Scene, vertices: Any, normals: Any, triangles: Any, guard: bool
 ) -> tuple[Fragments | MeshFragments, Array]:
     """:func:`mesh_fragments`, and whether every vertex is in front of the eye (where
-    one is not, nothing is rasterized: the caller raises)."""
+    one is not and ``guard`` is set, nothing is rasterized: the caller raises)."""
     from ._raster import rasterize  # noqa: PLC0415
 
     scene = jax.lax.stop_gradient(scene)
@@ -350,7 +374,7 @@ def _mesh_stage(
 
     def host(window: Any, inv_w: Any, triangles: Any) -> tuple:
         window, inv_w = np.asarray(window), np.asarray(inv_w)
-        if not np.all(inv_w > 0):  # not rasterized: the caller raises
+        if guard and not np.all(inv_w > 0):  # not rasterized: the caller raises
             return (
                 np.full(npix, -1, np.int32),
                 np.zeros((npix, 3), np.dtype(dtype)),

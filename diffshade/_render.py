@@ -7,7 +7,6 @@ runs the lighting equation on them and is the hot, differentiated path;
 
 from __future__ import annotations
 
-import functools
 import math
 from typing import Any
 
@@ -21,6 +20,7 @@ from ._geometry import (
     Footprints,
     Fragments,
     MeshFragments,
+    _without_lighting,
     footprints,
     mesh_fragments,
     sphere_fragments,
@@ -32,7 +32,6 @@ from ._memory import max_memory, render_bytes
 from ._safe import Vec3
 from ._scene import (
     Frustum,
-    LightModel,
     Material,
     Ortho,
     Perspective,
@@ -40,7 +39,6 @@ from ._scene import (
     Sphere,
     Viewport,
     _is_concrete,
-    cast,
 )
 
 
@@ -75,24 +73,6 @@ def fragments(scene: Scene) -> Fragments:
         # Traced (inside jit or vmap), the key is None: not kept.
         return lookup(_MESH_CACHE, _camera_key(scene), lambda: stage(scene), _MESH_CACHE_BYTES)
     raise ValueError(f"Scene.geometry: no renderer for {type(scene.geometry).__name__}")
-
-
-@functools.cache
-def _plain_lighting(dtype: Any) -> tuple[LightModel, Material]:
-    # Concrete even when first asked inside a transformation (cached for every later one).
-    with jax.ensure_compile_time_eval():
-        return cast(LightModel(), dtype), cast(Material(), dtype)
-
-
-def _without_lighting(scene: Scene) -> Scene:
-    """``scene`` with no lights and a default light model and material (in its dtype),
-    for the compiled geometry stage, which reads none of them: scenes that differ only
-    in their lighting (a model selection's candidates, a spot cone on or off) then share
-    one compiled ray cast instead of each compiling its own."""
-    light_model, material = _plain_lighting(jnp.dtype(scene.dtype))
-    return eqx.tree_at(
-        lambda s: (s.lights, s.light_model, s.material), scene, ((), light_model, material)
-    )
 
 
 # The analytic ray cast is many small operations: compiled, it is one call.

@@ -356,8 +356,9 @@ def test_mesh_fragments_are_kept_per_camera(monkeypatch):
 def test_mesh_fragments_are_those_a_render_traces(shade_model):
     """``ds.fragments`` of a concrete mesh scene is one compiled program, so its samples
     are bit for bit those that a render (which traces the stage inside its own program)
-    shades: run op by op they differed by up to 2e-5 in the float32 barycentric weights
-    under a perspective camera, where XLA's fused window arithmetic rounds otherwise."""
+    shades, and shading them is the render: run op by op they differed by up to 2e-5 in
+    the float32 barycentric weights under a perspective camera, where XLA's fused window
+    arithmetic rounds otherwise."""
     s = ds.lecture_scene(
         geometry=ds.Icosphere(0.8, 2),
         viewport=ds.Viewport(41, 37),
@@ -370,3 +371,5 @@ def test_mesh_fragments_are_those_a_render_traces(shade_model):
     assert type(alone) is type(traced)
     for a, b in zip(jax.tree.leaves(alone), jax.tree.leaves(traced), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # What a user sees: shading the fragments is the render, to the bit.
+    np.testing.assert_array_equal(np.asarray(ds.shade(s, alone)), np.asarray(ds.render(s)))

@@ -265,9 +265,9 @@ def test_scenes_that_differ_in_lighting_share_the_compiled_ray_cast():
     stand-in lighting made first inside a transformation does not leak a tracer."""
     import equinox as eqx
 
-    from diffshade import _render
+    from diffshade import _geometry, _render
 
-    _render._plain_lighting.cache_clear()
+    _geometry._plain_lighting.cache_clear()
     s = ds.lecture_scene(geometry=ds.Sphere(), viewport=ds.Viewport(13, 11))
     traced = jax.jit(lambda d: ds.render(eqx.tree_at(lambda t: t.material.diffuse, s, d)))
     np.testing.assert_allclose(traced(s.material.diffuse), ds.render(s), rtol=1e-12)
@@ -283,5 +283,32 @@ def test_scenes_that_differ_in_lighting_share_the_compiled_ray_cast():
     )
     b = ds.fragments(lit)
     assert _render._sphere_fragments._cached._cache_size() == before
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_mesh_scenes_that_differ_in_lighting_share_the_compiled_mesh_stage():
+    """The mesh's geometry stage is compiled without the lights and material too: a
+    second light or another material on the same camera reuses its program (each new
+    lighting compiled it anew, about 0.5 s)."""
+    import equinox as eqx
+
+    from diffshade import _geometry, _render
+
+    s = ds.lecture_scene(geometry=ds.GlutSphere(1.0, 10, 8), viewport=ds.Viewport(15, 13))
+    _render._MESH_CACHE.clear()
+    a = ds.fragments(s)
+    before = _geometry._mesh_stage._cached._cache_size()
+    lit = eqx.tree_at(
+        lambda t: (t.lights, t.material),
+        s,
+        (
+            (*s.lights, ds.Light(position=(0, 0, 3, 1), spot_cutoff=30.0)),
+            ds.Material(specular=(1, 1, 1), shininess=3.0),
+        ),
+    )
+    _render._MESH_CACHE.clear()
+    b = ds.fragments(lit)
+    assert _geometry._mesh_stage._cached._cache_size() == before
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

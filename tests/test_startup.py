@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -156,7 +157,21 @@ def test_unknown_names_and_private_modules():
 # A fit's own programs: the render, the ray cast or the mesh's rasterization, and the
 # solves and summaries (made by ``_export.exportable``, traced as ``flat``; a batch's
 # are ``_solve_items_impl``, ``_rss_items`` and ``_summarize_items``).
-OWN_PROGRAMS = ("_render", "sphere_fragments", "_mesh_stage", "flat", "_items")
+OWN_PROGRAMS = {
+    "_render",
+    "sphere_fragments",
+    "_mesh_stage",
+    "flat",
+    "_solve_items_impl",
+    "_rss_items",
+    "_summarize_items",
+}
+
+
+def _program(name: str) -> str:
+    """A lowered program's function name (JAX reports ``jit(name)``)."""
+    m = re.fullmatch(r"jit\((.*)\)", name)
+    return m.group(1) if m else name
 
 
 @pytest.mark.parametrize(
@@ -203,7 +218,11 @@ else:
     out = _loaded_after(code)
     lowered, error = out["result"]
     assert error < (1e-6 if x64 else 1e-4)
-    assert all(any(own in name for own in OWN_PROGRAMS) for name in lowered), lowered
+    names = [_program(n) for n in lowered]
+    assert set(names) <= OWN_PROGRAMS, lowered
+    # The listener heard the stages it must have (not vacuous where JAX is silent).
+    assert names[0] == "_render", lowered
+    assert ("_mesh_stage" if geometry == "GlutSphere" else "sphere_fragments") in names
+    assert ("_solve_items_impl" if "fit_batch" in call else "flat") in names
     if geometry == "Sphere" and call.startswith("ds.fit(("):
-        assert len(lowered) == 4, lowered
-        assert "render" in lowered[0] and "sphere_fragments" in lowered[1], lowered
+        assert names == ["_render", "sphere_fragments", "flat", "flat"], lowered
