@@ -22,16 +22,18 @@ def lookup(
     budget: float = math.inf,
     entries: int | None = None,
 ) -> Any:
-    """``cache[key]``'s value, made by ``make()`` where it is missing (``key`` None: made,
-    not kept). Entries are ``(value, bytes)``, the most recently used last; a new entry
-    drops the least recently used while all of them would hold more than ``budget``
-    bytes, or number more than ``entries``, but never itself. (Another thread may have
-    dropped one already: it is not dropped twice.)"""
+    """``cache[key]``'s value, made by ``make()`` where it is missing (``key`` None, or a
+    value holding tracers: made, not kept). Entries are ``(value, bytes)``, the most
+    recently used last; a new entry drops the least recently used while all of them
+    would hold more than ``budget`` bytes, or number more than ``entries``, but never
+    itself. (Another thread may have dropped one already: it is not dropped twice.)"""
     if key is None:
         return make()
     entry = cache.pop(key, None)
     if entry is None:
         value = make()
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(value)):
+            return value  # made under a transformation (from concrete inputs): not kept
         entry = (value, sum(getattr(x, "nbytes", 0) for x in jax.tree.leaves(value)))
         limit = math.inf if entries is None else entries - 1
         while cache and (

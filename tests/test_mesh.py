@@ -373,3 +373,19 @@ def test_mesh_fragments_are_those_a_render_traces(shade_model):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # What a user sees: shading the fragments is the render, to the bit.
     np.testing.assert_array_equal(np.asarray(ds.shade(s, alone)), np.asarray(ds.render(s)))
+
+
+def test_fragments_made_inside_a_jit_are_not_kept(monkeypatch):
+    """A mesh's fragments made while tracing (a concrete camera, a traced material) are
+    tracers: kept by the camera, they leaked into the next concrete call."""
+    from diffshade import _render
+
+    monkeypatch.setattr(_render, "_MESH_CACHE", {})
+    s = ds.lecture_scene(geometry=ds.GlutSphere(1.0, 10, 8), viewport=ds.Viewport(15, 13))
+
+    def image(d):
+        t = eqx.tree_at(lambda t: t.material.diffuse, s, d)
+        return ds.shade(t, ds.fragments(t))
+
+    traced = jax.jit(image)(s.material.diffuse)
+    np.testing.assert_allclose(np.asarray(ds.shade(s, ds.fragments(s))), traced, rtol=1e-6)
