@@ -66,8 +66,17 @@ def on_host(fn: Any, *leaves: Any) -> Any:
     its own, per shape and dtype: 10-40 ms each the first time in a process); with
     ``jnp`` where one is traced."""
     if all(_is_concrete(x) for x in leaves):
-        return jax.device_put(fn(np, *(np.asarray(x) for x in leaves)))
+        return jax.device_put(fn(np, *(np.asarray(x) for x in leaves)), _placement(*leaves))
     return fn(jnp, *leaves)
+
+
+def _placement(*leaves: Any) -> Any:
+    """The device of the first leaf committed to one (where ``jnp`` would have left the
+    result), else None: the default device, uncommitted."""
+    for x in leaves:
+        if isinstance(x, jax.Array) and x.committed and len(x.devices()) == 1:
+            return next(iter(x.devices()))
+    return None
 
 
 def _float(x: Any) -> Any:
@@ -87,7 +96,7 @@ def _color(x: Any) -> Any:
     x = _float(x)
     if isinstance(x, jax.Array) and x.shape == (3,):
         if _is_concrete(x):  # on the host: jnp would compile programs for it (once each)
-            return jax.device_put(np.append(np.asarray(x), 1).astype(x.dtype))
+            return jax.device_put(np.append(np.asarray(x), 1).astype(x.dtype), _placement(x))
         x = jnp.concatenate([x, jnp.ones((1,), x.dtype)])
     return x
 

@@ -308,3 +308,28 @@ def jax_leaves(tree):
     import jax
 
     return [np.asarray(x) for x in jax.tree.leaves(tree)]
+
+
+def test_host_edits_keep_a_committed_device():
+    """Colors and parameters edited on the host (``on_host``, a color's alpha) go back
+    where a committed leaf was, as ``jnp`` would have left them; uncommitted leaves stay
+    uncommitted."""
+    import jax
+    import jax.numpy as jnp
+
+    from diffshade import _params
+
+    device = jax.devices()[-1]
+    committed = jax.device_put(jnp.asarray([0.2, 0.3, 0.4]), device)
+    m = ds.Material(diffuse=committed)
+    assert m.diffuse.committed and m.diffuse.devices() == {device}
+    s = ds.Scene(material=m)
+    p = _params.param(s, "material.diffuse")
+    got = _params.get(s, p)
+    assert got.committed and got.devices() == {device}
+    np.testing.assert_array_equal(np.asarray(got), [0.2, 0.3, 0.4])
+    put = _params.put(s, p, np.array([0.5, 0.6, 0.7]))
+    assert put.material.diffuse.committed and put.material.diffuse.devices() == {device}
+    np.testing.assert_array_equal(np.asarray(put.material.diffuse), [0.5, 0.6, 0.7, 1.0])
+    plain = ds.Material(diffuse=(0.2, 0.3, 0.4))
+    assert not plain.diffuse.committed
