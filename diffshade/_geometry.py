@@ -20,7 +20,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._camera import eye_rays, mirrors
 from ._safe import Vec3, dot, normalize
-from ._scene import LightModel, Material, Ortho, Scene, Sphere, cast
+from ._scene import LightModel, Material, Ortho, Scene, Sphere, _is_concrete, cast
 
 
 def _place(frags: Any, values: Array, background: Array) -> Array:
@@ -339,13 +339,14 @@ def mesh_fragments(scene: Scene) -> Fragments | MeshFragments:
     2.4 s of a first fit on the GLUT sphere.
     """
     mesh = scene.geometry.mesh()  # type: ignore[attr-defined]
-    # Concrete, nothing is rasterized where a vertex is behind the eye (the caller
-    # raises); traced (a render), the stage rasterizes whatever it gets, as it did.
-    concrete = not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(scene))
-    frags, in_front = _mesh_stage(
-        _without_lighting(scene), mesh.vertices, mesh.normals, mesh.triangles, concrete
-    )
-    if concrete and not bool(in_front):
+    arrays = (_without_lighting(scene), mesh.vertices, mesh.normals, mesh.triangles)
+    # Run, nothing is rasterized where a vertex is behind the eye, and this raises; traced
+    # (inside a render, or any outer transformation, even of a concrete scene), the stage
+    # rasterizes whatever it gets, as it always did.
+    frags, in_front = _mesh_stage(*arrays, True)
+    if not _is_concrete(in_front):
+        return _mesh_stage(*arrays, False)[0]
+    if not bool(in_front):
         raise ValueError(
             "Scene.geometry: part of the mesh is at or behind the eye plane (w <= 0), "
             "which this rasterizer does not clip; move it in front of the camera"

@@ -389,3 +389,11 @@ def test_fragments_made_inside_a_jit_are_not_kept(monkeypatch):
 
     traced = jax.jit(image)(s.material.diffuse)
     np.testing.assert_allclose(np.asarray(ds.shade(s, ds.fragments(s))), traced, rtol=1e-6)
+
+
+def test_fragments_of_a_concrete_mesh_scene_inside_a_jit():
+    """A concrete scene closed over by an outer jit: its fragments are traced there, so
+    the in-front check cannot be read; the stage rasterizes as a render does."""
+    s = ds.lecture_scene(geometry=ds.GlutSphere(1.0, 10, 8), viewport=ds.Viewport(15, 13))
+    image = jax.jit(lambda x: ds.shade(s, ds.fragments(s)) * x)(2.0)
+    np.testing.assert_allclose(image, 2 * np.asarray(ds.shade(s, ds.fragments(s))), rtol=1e-6)
