@@ -14,6 +14,8 @@ from typing import Any
 
 import jax
 
+from ._scene import _is_concrete
+
 
 def lookup(
     cache: dict,
@@ -32,7 +34,7 @@ def lookup(
     entry = cache.pop(key, None)
     if entry is None:
         value = make()
-        if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(value)):
+        if not all(_is_concrete(x) for x in jax.tree.leaves(value)):
             return value  # made under a transformation (from concrete inputs): not kept
         entry = (value, sum(getattr(x, "nbytes", 0) for x in jax.tree.leaves(value)))
         limit = math.inf if entries is None else entries - 1

@@ -70,7 +70,7 @@ def fragments(scene: Scene) -> Fragments:
         return _sphere_fragments(lean) if n == 1 else _sphere_footprints(lean)
     if hasattr(scene.geometry, "mesh"):
         stage = mesh_fragments if n == 1 else footprints
-        # Traced (inside jit or vmap), the key is None: not kept.
+        # A traced camera has no key, and fragments made under a trace are not kept.
         return lookup(_MESH_CACHE, _camera_key(scene), lambda: stage(scene), _MESH_CACHE_BYTES)
     raise ValueError(f"Scene.geometry: no renderer for {type(scene.geometry).__name__}")
 

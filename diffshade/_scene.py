@@ -95,9 +95,7 @@ def _float(x: Any) -> Any:
 def _color(x: Any) -> Any:
     x = _float(x)
     if isinstance(x, jax.Array) and x.shape == (3,):
-        if _is_concrete(x):  # on the host: jnp would compile programs for it (once each)
-            return jax.device_put(np.append(np.asarray(x), 1).astype(x.dtype), _placement(x))
-        x = jnp.concatenate([x, jnp.ones((1,), x.dtype)])
+        return on_host(lambda xp, a: xp.concatenate([a, xp.ones((1,), a.dtype)]), x)
     return x
 
 
