@@ -20,6 +20,10 @@ class CommandError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
+# The demo's perturbed start (the benchmarks fit from it too).
+DEMO_START = {"diffuse": (0.7, 0.35, 0.6), "specular": (0.6, 0.8, 1.3), "shininess": 40.0}
+
+
 def positive_float(text: str) -> float:
     """An option's value: a finite number > 0."""
     try:
@@ -106,9 +110,7 @@ def _demo(args: argparse.Namespace) -> None:
 
     # Fit diffuse, specular and shininess back from a perturbed start.
     free = ("material.diffuse", "material.specular", "material.shininess")
-    start = ds.lecture_scene(
-        material=ds.Material(diffuse=(0.7, 0.35, 0.6), specular=(0.6, 0.8, 1.3), shininess=40.0)
-    )
+    start = ds.lecture_scene(material=ds.Material(**DEMO_START))
     result = ds.fit((start, image), free)
     print(
         f"  fitted {', '.join(free)} from a perturbed start: {result.status}, "

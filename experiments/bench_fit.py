@@ -224,8 +224,9 @@ def bench_demo(ds, repeat):
 
     truth = ds.lecture_scene()
     image = np.asarray(ds.render(truth))
-    material = ds.Material(diffuse=(0.7, 0.35, 0.6), specular=(0.6, 0.8, 1.3), shininess=40.0)
-    start = ds.lecture_scene(material=material)
+    from diffshade.cli import DEMO_START  # noqa: PLC0415
+
+    start = ds.lecture_scene(material=ds.Material(**DEMO_START))
     want = np.array([0.5] * 3 + [1.0] * 3 + [25.0])
     reduce_view = fit_module.reduce_view
     out = {}
@@ -364,7 +365,8 @@ if what in ("fit", "cached"):
                       "steps": r.steps, "error": float(np.max(np.abs(r.values / truth - 1)))}))
     raise SystemExit
 if what == "demo":  # the demo's fit: the lecture's GLUT sphere, smooth, 500x500
-    material = ds.Material(diffuse=(0.7, 0.35, 0.6), specular=(0.6, 0.8, 1.3), shininess=40.0)
+    from diffshade.cli import DEMO_START
+    material = ds.Material(**DEMO_START)
     image = np.asarray(ds.render(ds.lecture_scene()))
     jax.block_until_ready(jnp.zeros(1))
     t0 = time.perf_counter()
