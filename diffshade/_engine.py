@@ -28,6 +28,8 @@ import numpy as np
 import optimistix as optx
 
 from ._export import exportable
+from ._lean import applies as lean_applies
+from ._lean import lean_solve, shares_channels
 from ._params import BOUNDARY_OFFSET, Param, lower_bound, split
 from ._problem import (
     _lower,
@@ -338,6 +340,16 @@ def _solve_separable(problem: _Problem, u0: jax.Array, solver: Any, max_steps: i
 
 
 @exportable
+def _solve_lean(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, shared: bool):
+    """:func:`_lean.lean_solve` with the default solver's tolerances, its result as an
+    integer code."""
+    theta, result, steps, valid, rss = lean_solve(
+        problem, u0, solver.rtol, solver.atol, max_steps, shared
+    )
+    return theta, status_code(result), steps, valid, rss
+
+
+@exportable
 def _solve_plain(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int):
     """:func:`plain_solve` with its result as an integer code."""
     theta, result, steps = plain_solve(problem, u0, solver, max_steps)
@@ -425,6 +437,11 @@ class _Single:
         used = sum(int(np.sum(np.asarray(v.sqrt_w) > 0)) for v in problem.views)
         self._floor_rss = used * floor**2
         self._rss_at: dict[bytes, float] = {}  # the separable solves' results' sums
+        # The default solver's separable phase takes the lean solve first (``_lean``).
+        self.lean = isinstance(solver, BoundedLevenbergMarquardt) and lean_applies(
+            problem, self.dtype
+        )
+        self.shared = self.lean and shares_channels(problem)
 
     def floor_rss(self, rows: np.ndarray) -> np.ndarray:
         return np.full(len(rows), self._floor_rss)
@@ -435,9 +452,18 @@ class _Single:
         return np.asarray(u[0], self.dtype)
 
     def separable(self, rows: np.ndarray, u: np.ndarray) -> tuple:
-        theta, code, steps, valid, rss = _solve_separable(
-            self.problem, self._u(u), self.solver, self.max_steps
-        )
+        spent = 0
+        if self.lean:
+            theta, code, steps, valid, rss = _solve_lean(
+                self.problem, self._u(u), self.solver, self.max_steps, self.shared
+            )
+            spent = int(steps)
+        if not self.lean or int(code) != SUCCESSFUL:
+            # Where the lean solve does not end successfully: the solver's own solve.
+            theta, code, steps, valid, rss = _solve_separable(
+                self.problem, self._u(u), self.solver, self.max_steps
+            )
+            steps = steps + spent
         out = _rows(theta, code, steps, valid)
         self._rss_at[out[0][0].tobytes()] = float(rss)
         return out

@@ -1,0 +1,469 @@
+"""The lean separable solve: Newton's method on the sum of squares that the closed-form
+colors leave, from weighted sums over the pixels, without a residual Jacobian.
+
+For nonlinear parameters ``u`` (shininess, spot exponent, attenuation, positions) the
+image is ``b(u) + sum_k B_k(u) theta_k`` (:mod:`._separable`), and the colors ``theta``
+are the nonnegative least-squares solution for each channel. With the columns
+``X = [B_1 .. B_K, z]`` (``z = target - b``) and ``c = [theta, -1]``, the residual is
+``rho = X c`` and the reduced objective ``f(u) = sum w rho^2``. At the colors' optimum
+(on its support ``S``, ``theta`` fixed at 0 off it) the derivatives of ``f`` are, by
+the envelope theorem:
+
+- ``df/du_a = 2 sum w rho drho_a``, with ``drho_a = dX_a c`` (the colors held);
+- ``d2f/du_a du_b = 2 sum w (rho d2rho_ab + drho_a drho_b) - 2 q_a^T G_SS^-1 q_b``,
+  ``q_a[k] = sum w (dB_ak rho + B_k drho_a)`` for ``k`` in ``S`` and ``G = B^T W B``.
+
+So a step needs the columns, their first and second derivatives in ``u`` (nested
+forward mode through the lighting model), and a few reductions over the pixels: no
+``(n, p)`` Jacobian, no QR. The columns that no nonlinear parameter reaches (the
+diffuse basis when only the shininess is free) are evaluated once per solve, with their
+products; a step evaluates and reduces only the others (:func:`varying_columns`).
+
+:class:`ReducedNewton` is the optimistix minimiser that takes these steps: Newton's
+method with Levenberg-Marquardt damping and the bounds of
+:class:`~diffshade._solver.BoundedLevenbergMarquardt` (a parameter can end exactly on
+its bound), its gain ratio and Nielsen's damping update.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from ._params import Param, split
+from ._problem import _lower, _natural, _Problem, _residuals, _sum_of_squares
+from ._separable import NNLS_MAX_COLORS, _assemble, _bases, _owner_of_part, _spd_solve, nnls_solve
+from ._solver import _lower as _lower_option
+
+# A lean solve for at most this many nonlinear parameters (its second derivatives are
+# ``m^2`` tangent images).
+MAX_NONLINEAR = 3
+
+
+def _reached(part: str, light: int | None, nonlinear: Sequence[Param]) -> bool:
+    """Whether a nonlinear parameter changes a part of the lighting equation: the
+    shininess the specular parts; a light's own parameters (position, attenuation,
+    spotlight) its three parts, which OpenGL attenuates and spot-scales together;
+    anything else every part."""
+    for p in nonlinear:
+        if p.name == "material.shininess":
+            if part == "specular":
+                return True
+        elif p.name.startswith("lights[") and p.kind != "color":
+            if light is not None and p.name.startswith(f"lights[{light}]."):
+                return True
+        else:
+            return True
+    return False
+
+
+def varying_columns(problem: _Problem) -> tuple[int, ...]:
+    """The columns (``0..K-1`` the closed-form colors' bases, ``K`` the target less the
+    fixed rest) that a nonlinear parameter changes. Static: from the parameters' names
+    and the scene's lights."""
+    nonlinear = [p for k, p in enumerate(problem.params) if k not in problem.linear]
+    linear = [problem.params[k] for k in problem.linear]
+    K = len(linear)
+    lights = max(len(v.scene.lights) for v in problem.views)
+    parts = [("emission", None), ("global_ambient", None)]
+    parts += [(part, i) for i in range(lights) for part in ("ambient", "diffuse", "specular")]
+    out = set()
+    for part, light in parts:
+        if _reached(part, light, nonlinear):
+            k = _owner_of_part(part, light, linear)
+            out.add(K if k is None else k)
+    return tuple(sorted(out))
+
+
+def applies(problem: _Problem, dtype: Any) -> bool:
+    """Whether ``ds.fit``'s separable phase takes the lean solve: float64 (its sums are
+    normal equations), closed-form colors (at most :data:`NNLS_MAX_COLORS`, solved
+    exactly) and 1 to :data:`MAX_NONLINEAR` nonlinear numbers, bounded ones solved as
+    they are."""
+    m = sum(p.size for k, p in enumerate(problem.params) if k not in problem.linear)
+    return (
+        jnp.dtype(dtype) == jnp.float64
+        and 0 < len(problem.linear) <= NNLS_MAX_COLORS
+        and 0 < m <= MAX_NONLINEAR
+        and not problem.log
+    )
+
+
+def shares_channels(problem: _Problem) -> bool:
+    """Whether the closed-form colors' bases are the same in every channel, and so are the
+    weights (host arrays, as ``ds.fit`` holds them): each basis is then one image, not
+    one per channel. A basis's channels come from the fixed color that multiplies the
+    free one in each of its parts (a material color's light's, a light color's
+    material's), so those must be gray; a view's fixed rest may have any color. Needs
+    the target less that rest to be all that varies by channel: no nonlinear parameter
+    may change the rest."""
+    C = problem.views[0].target.shape[-1]
+    K = len(problem.linear)
+    if C == 1:
+        return True
+    if K in varying_columns(problem):
+        return False
+    linear = [problem.params[k] for k in problem.linear]
+    names = {p.name for p in linear}
+    for v in problem.views:
+        w = np.asarray(v.sqrt_w)
+        if w.ndim == 2 and w.shape[-1] > 1 and np.any(w != w[:, :1]):
+            return False
+        scene = v.scene
+        partners = {"material.ambient": [scene.light_model.ambient]}
+        partners["light_model.ambient"] = [scene.material.ambient]
+        for i, light in enumerate(scene.lights):
+            for key in ("ambient", "diffuse", "specular"):
+                partners.setdefault(f"material.{key}", []).append(getattr(light, key))
+                partners[f"lights[{i}].{key}"] = [getattr(scene.material, key)]
+        for name in names:
+            for color in partners.get(name, []):
+                rgb = np.asarray(color)[:C]
+                if np.any(rgb != rgb[0]):
+                    return False
+    return True
+
+
+def _columns(u: jax.Array, problem: _Problem, shared: bool = False) -> list[jax.Array]:
+    """The bases (``(N, C)`` each, or ``(N,)`` where ``shared``) and the target less the
+    fixed rest ``(N, C)``, the views' pixels one after the other."""
+    nonlinear = [p for k, p in enumerate(problem.params) if k not in problem.linear]
+    theta_n = _natural(nonlinear, u, problem.log)
+    K = len(problem.linear)
+    per_view = []
+    for (B, b), v in zip(_bases(theta_n, problem), problem.views, strict=True):
+        B = [x[:, 0] if shared else x for x in B]
+        per_view.append([*B, v.target - b])
+    return [jnp.concatenate([cols[j] for cols in per_view]) for j in range(K + 1)]
+
+
+def _weights(problem: _Problem, shared: bool) -> jax.Array:
+    """Each residual's weight (the square of its root): ``(N, C)``, or ``(N,)``."""
+    out = []
+    for v in problem.views:
+        w = jnp.asarray(v.sqrt_w) ** 2
+        out.append(
+            w.reshape(w.shape[0], -1)[:, 0] if shared else jnp.broadcast_to(w, v.target.shape)
+        )
+    return jnp.concatenate(out)
+
+
+class Constants(eqx.Module):
+    """What a solve computes once: the weights, the columns no nonlinear parameter changes,
+    and the sums of their pairwise products (per channel)."""
+
+    w: jax.Array
+    fixed: list[jax.Array]  # the columns that do not vary, in order
+    sums: jax.Array  # (pairs of them, C)
+    shared: bool = eqx.field(static=True)
+
+
+def _pairs(n: int) -> list[tuple[int, int]]:
+    return [(i, j) for i in range(n) for j in range(i, n)]
+
+
+def _per_channel(x: jax.Array, C: int) -> jax.Array:
+    return x if x.ndim == 2 else x[:, None] * jnp.ones((1, C), x.dtype)
+
+
+def constants(problem: _Problem, u0: jax.Array, shared: bool) -> Constants:
+    K = len(problem.linear)
+    C = problem.views[0].target.shape[-1]
+    vary = varying_columns(problem)
+    cols = _columns(u0, problem, shared)
+    w = _weights(problem, shared)
+    fixed = [cols[j] for j in range(K + 1) if j not in vary]
+    full = [_per_channel(x, C) for x in fixed]
+    wc = _per_channel(w, C)
+    sums = [jnp.sum(wc * full[i] * full[j], axis=0) for i, j in _pairs(len(fixed))]
+    sums = jnp.stack(sums) if sums else jnp.zeros((0, C), u0.dtype)
+    return Constants(w, fixed, sums, shared)
+
+
+def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, tuple]:
+    """The reduced objective at ``u`` (the nonlinear parameters, solved space), with its
+    gradient, its Hessian and the closed-form colors there (color k's channels, in
+    order), all from one product per step: the varying columns and their first and
+    second derivatives (rows) against every column and the first derivatives, summed
+    over the pixels with the weights."""
+    problem, const = args
+    K = len(problem.linear)
+    C = problem.views[0].target.shape[-1]
+    vary = list(varying_columns(problem))
+    fixed_at = [j for j in range(K + 1) if j not in vary]
+    m, v = u.shape[0], len(vary)
+    eye = jnp.eye(m, dtype=u.dtype)
+
+    def moving(x: jax.Array) -> list[jax.Array]:
+        cols = _columns(x, problem, const.shared)
+        return [cols[j] for j in vary]
+
+    V, dV = jax.vmap(lambda e: jax.jvp(moving, (u,), (e,)), out_axes=(None, 0))(eye)
+    # V[i] (N[, C]) and dV[i] (m, N[, C]) for the i-th varying column.
+    cols = [V[vary.index(j)] if j in vary else const.fixed[fixed_at.index(j)] for j in range(K + 1)]
+    # Symbols: x_j (the columns), then d_aj (their derivatives in u_a).
+    x_at = list(range(K + 1))
+    d_at = {(a, j): K + 1 + a * v + i for a in range(m) for i, j in enumerate(vary)}
+    S = K + 1 + m * v
+    rows = [cols[j] for j in vary]
+    rows += [dV[i][a] for a in range(m) for i in range(v)]
+    row_at = [x_at[j] for j in vary] + [d_at[a, j] for a in range(m) for j in vary]
+    col_list = [*cols, *(dV[i][a] for a in range(m) for i in range(v))]
+    col_at = [*x_at, *(d_at[a, j] for a in range(m) for j in vary)]
+    w = const.w
+    R = jnp.stack(rows) * w  # (r, N[, C])
+    if const.shared:
+        shared_cols = [q for q, at in zip(col_list, col_at, strict=True) if at != K]
+        shared_at = [at for at in col_at if at != K]
+        prod = R @ jnp.stack(shared_cols).T  # (r, q)
+        prod_z = R @ cols[K]  # (r, C)
+        at = np.array(shared_at)
+        blocks = [
+            (prod[:, :, None] * jnp.ones(C, u.dtype), at),
+            (prod_z[:, None, :], np.array([K])),
+        ]
+    else:
+        blocks = [(jnp.einsum("rnc,qnc->rqc", R, jnp.stack(col_list)), np.array(col_at))]
+    gamma = jnp.zeros((S, S, C), u.dtype)
+    ra = np.array(row_at)
+    for block, ca in blocks:
+        gamma = gamma.at[ra[:, None], ca[None, :]].set(block)
+        gamma = gamma.at[ca[None, :], ra[:, None]].set(block)
+    for (i, j), s_ij in zip(_pairs(len(fixed_at)), const.sums, strict=True):
+        gamma = gamma.at[fixed_at[i], fixed_at[j]].set(s_ij)
+        gamma = gamma.at[fixed_at[j], fixed_at[i]].set(s_ij)
+    G = [[gamma[k, l] for l in range(K)] for k in range(K)]
+    energy = gamma[K, K]
+    # The same tiny ridge and tie as the separable solve's closed form (_separable).
+    top = jnp.max(jnp.stack([G[k][k] for k in range(K)]), axis=0)
+    ridge = 1e-14 * top + jnp.finfo(top.dtype).tiny
+    G = [[G[i][j] + (ridge if i == j else 0.0) for j in range(K)] for i in range(K)]
+    tie = 64 * jnp.finfo(top.dtype).eps * energy
+    theta = nnls_solve(G, [gamma[k, K] for k in range(K)], tie)  # K arrays over C
+    c = jnp.stack([*theta, -jnp.ones_like(theta[0])])  # (K + 1, C)
+    e0 = jnp.zeros((S, C), u.dtype).at[: K + 1].set(c)
+    e1 = jnp.stack(
+        [
+            jnp.zeros((S, C), u.dtype)
+            .at[np.array([d_at[a, j] for j in vary])]
+            .set(c[np.array(vary)])
+            for a in range(m)
+        ]
+    )  # (m, S, C)
+    g0 = jnp.einsum("stc,tc->sc", gamma, e0)  # Gamma e0
+    g1 = jnp.einsum("stc,atc->asc", gamma, e1)  # Gamma e1_a
+    # The sum of squares and the gradient from the residuals themselves: the sums above
+    # cancel to rounding where the residuals are small, and a sum of squares that
+    # rounding makes go up rejects good steps near the end.
+    rho = sum(_per_channel(cols[j], C) * c[j] for j in range(K + 1))  # (N, C)
+    drho = jnp.stack(
+        [sum(_per_channel(dV[i][a], C) * c[j] for i, j in enumerate(vary)) for a in range(m)]
+    )
+    wr = (_per_channel(w, C) * rho).reshape(-1)
+    f = wr @ rho.reshape(-1)
+    grad = 2 * (drho.reshape(m, -1) @ wr)
+    # q[k] (m, C): the change of the colors' normal equations with u, the colors held;
+    # the colors' own change is -G_SS^-1 q on their support (0 off it).
+    q = []
+    for k in range(K):
+        qk = g1[:, k]
+        if k in vary:
+            qk = qk + jnp.stack([g0[d_at[a, k]] for a in range(m)])
+        q.append(qk)
+    on = [t > 0 for t in theta]
+    Gs = [
+        [jnp.where(on[i] & on[j], G[i][j], 1.0 if i == j else 0.0) for j in range(K)]
+        for i in range(K)
+    ]
+    rhs = [jnp.where(on[k], q[k], 0.0) for k in range(K)]  # (m, C) each
+    sol = jnp.stack(_spd_solve(Gs, rhs))  # (K, m, C)
+    # The gradient is J^T W rho: B^T W rho is 0 where the colors solve their normal
+    # equations exactly, but those come from the sums and are off by their rounding,
+    # which would stall the solve short of the precision the residuals allow.
+    w_rho = _per_channel(w, C) * rho
+    if const.shared:
+        b_rho = jnp.stack(cols[:K]) @ w_rho  # (K, C)
+    else:
+        b_rho = jnp.stack([jnp.sum(cols[k] * w_rho, axis=0) for k in range(K)])
+    grad = grad - 2 * jnp.einsum("kac,kc->a", sol, jnp.where(jnp.stack(on), b_rho, 0.0))
+    # Gauss-Newton: J_a = drho_a - B sol_a (the reduced residuals' Jacobian), and
+    # J^T W J from the same sums (B^T W drho_b is g1's color rows).
+    Gk = jnp.stack([jnp.stack(row) for row in G])  # (K, K, C)
+    cross = jnp.einsum("kac,bkc->ab", sol, g1[:, :K])
+    H = jnp.einsum("asc,bsc->ab", e1, g1) - cross - cross.T
+    H = 2 * (H + jnp.einsum("kac,klc,lbc->ab", sol, Gk, sol))
+    return f, (grad, 0.5 * (H + H.T), jnp.concatenate(theta))
+
+
+def linear_residuals(u: jax.Array, problem: _Problem, theta_l: jax.Array) -> jax.Array:
+    """The weighted residuals of the unclamped image with the colors ``theta_l`` (as
+    ``_separable`` gives them)."""
+    K = len(problem.linear)
+    cols = _columns(u, problem)
+    theta = theta_l.reshape(K, -1)
+    rho = sum(cols[k] * theta[k] for k in range(K)) - cols[K]
+    sqrt_w = jnp.concatenate(
+        [jnp.broadcast_to(jnp.asarray(v.sqrt_w), v.target.shape) for v in problem.views]
+    )
+    return (sqrt_w * rho).reshape(-1)
+
+
+class _State(eqx.Module):
+    y: jax.Array
+    f: jax.Array
+    g: jax.Array
+    H: jax.Array
+    lam: jax.Array
+    nu: jax.Array
+    step: jax.Array
+    count: jax.Array
+    terminate: jax.Array
+    result: optx.RESULTS
+    aux: Any
+
+
+class ReducedNewton(optx.AbstractMinimiser):
+    """Newton's method for a function that returns its own gradient and Hessian (``fn``
+    gives ``(f, (g, H, ...))``), with lower bounds (``options={"lower": ...}``, as for
+    :class:`~diffshade._solver.BoundedLevenbergMarquardt`), Levenberg-Marquardt damping
+    (``(H + lambda |diag H|) s = -g``; a scaled gradient step where that matrix is not
+    positive definite), the gain ratio against the quadratic model and Nielsen's damping
+    update. Stops as that solver does: when an accepted step, or the next proposal,
+    changes ``y`` by less than ``atol + rtol * |y|``."""
+
+    rtol: float
+    atol: float
+    norm: Callable = optx.max_norm
+    initial_damping: float = 1e-3
+
+    def _propose(self, y, H, g, lam, lower):
+        d = jnp.diag(H)
+        scale = jnp.max(d)
+        # Fixed: no effect on the objective, or on the bound and pushed outwards.
+        inert = d <= 1e-12 * scale + jnp.finfo(d.dtype).tiny
+        pinned = (y <= lower) & (g > 0)
+        free = ~(inert | pinned)
+        both = free[:, None] & free[None, :]
+        A = jnp.where(both, H + lam * jnp.diag(d), 0.0) + jnp.diag(jnp.where(free, 0.0, 1.0))
+        rhs = jnp.where(free, -g, 0.0)
+        L = jnp.linalg.cholesky(A)
+        s = jax.scipy.linalg.cho_solve((L, True), rhs)
+        s = jnp.where(free & jnp.all(jnp.isfinite(s)), s, 0.0)
+        return jnp.maximum(y + s, lower) - y
+
+    def _small(self, y, s):
+        return self.norm(s / (self.atol + self.rtol * jnp.abs(y))) < 1
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        del args, tags, f_struct
+        lower = _lower_option(options, y, y)
+        y = jnp.maximum(y, lower)
+        p = y.shape[0]
+        return _State(
+            y=y,
+            f=jnp.zeros((), y.dtype),
+            g=jnp.zeros(p, y.dtype),
+            H=jnp.zeros((p, p), y.dtype),
+            lam=jnp.asarray(self.initial_damping, y.dtype),
+            nu=jnp.asarray(2.0, y.dtype),
+            step=jnp.zeros_like(y),
+            count=jnp.array(-1),
+            terminate=jnp.array(False),
+            result=optx.RESULTS.successful,
+            aux=jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), aux_struct),
+        )
+
+    def step(self, fn, y, args, options, state, tags):
+        del y, tags
+        lower = _lower_option(options, state.y, state.y)
+        s = state.step
+        y_t = state.y + s
+        f_t, aux_t = fn(y_t, args)
+        g_t, H_t = aux_t[0], aux_t[1]
+        finite = jnp.isfinite(f_t) & jnp.all(jnp.isfinite(g_t)) & jnp.all(jnp.isfinite(H_t))
+        predicted = -(state.g @ s + 0.5 * s @ (state.H @ s))
+        actual = state.f - f_t
+        rho = actual / jnp.where(predicted > 0, predicted, 1.0)
+        first = state.count < 0
+        accept = first | (finite & (predicted > 0) & (f_t <= state.f) & (rho > 1e-4))
+        lam = jnp.where(
+            accept,
+            state.lam * jnp.maximum(1 / 3, 1 - (2 * rho - 1) ** 3),
+            state.lam * state.nu,
+        )
+        lam = jnp.where(first, state.lam, lam)
+        nu = jnp.where(accept, 2.0, 2 * state.nu).astype(state.nu.dtype)
+        keep = lambda new, old: jnp.where(accept, new, old)
+        y_n, f_n, g_n, H_n = (
+            keep(y_t, state.y),
+            keep(f_t, state.f),
+            keep(g_t, state.g),
+            keep(H_t, state.H),
+        )
+        aux = jax.tree.map(keep, aux_t, state.aux)
+        nxt = self._propose(y_n, H_n, g_n, lam, lower)
+        terminate = (accept & (self._small(y_t, s) | self._small(y_n, nxt))) | (~accept & self._small(y_n, nxt) & (lam > 1e8))
+        terminate = jnp.where(first, ~finite | self._small(y_n, nxt), terminate)
+        new = _State(
+            y=y_n,
+            f=f_n,
+            g=g_n,
+            H=H_n,
+            lam=lam.astype(state.lam.dtype),
+            nu=nu,
+            step=nxt,
+            count=state.count + 1,
+            terminate=terminate,
+            result=optx.RESULTS.where(
+                first & ~finite, optx.RESULTS.nonfinite, optx.RESULTS.successful
+            ),
+            aux=aux,
+        )
+        return y_n, new, aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        del fn, y, args, options, tags
+        return state.terminate, state.result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        del fn, args, options, state, tags, result
+        return y, aux, {}
+
+
+def lean_solve(
+    problem: _Problem, u0: jax.Array, rtol: float, atol: float, max_steps: int, shared: bool
+):
+    """The separable solve by :class:`ReducedNewton` (see :func:`applies`): natural values,
+    the optimistix result, the steps, whether the closed form holds there and the
+    (clamped) residuals' sum of squares, as ``_engine.separable_solve`` gives them."""
+    nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
+    parts = split(problem.params, u0)
+    un0 = jnp.concatenate([parts[k] for k in nonlinear])
+    lower = _lower([problem.params[k] for k in nonlinear], problem.log, u0.dtype)
+    sol = optx.minimise(
+        reduced,
+        ReducedNewton(rtol=rtol, atol=atol),
+        un0,
+        (problem, constants(problem, un0, shared)),
+        {"lower": lower},
+        has_aux=True,
+        max_steps=max_steps + 1,  # the first step evaluates the start
+        throw=False,
+    )
+    un = sol.value
+    _, _, theta_l = sol.aux
+    linear_res = linear_residuals(un, problem, theta_l)
+    theta = _assemble(problem, un, theta_l)
+    clamped = _residuals(theta, problem)
+    rss = _sum_of_squares(clamped)
+    gap = jnp.max(jnp.abs(clamped - linear_res))
+    tol = 100 * jnp.finfo(theta.dtype).eps * (1 + jnp.max(jnp.abs(clamped)))
+    valid = (jnp.min(theta_l) >= 0) & (gap <= tol) & jnp.all(jnp.isfinite(theta))
+    steps = jnp.maximum(sol.stats["num_steps"] - 1, 0)
+    return theta, sol.result, steps, valid, rss

@@ -1,0 +1,234 @@
+"""The lean separable solve (``_lean``): its reduced objective's gradient and Hessian
+against finite differences of the separable solve's own sum of squares (``_separable``,
+written apart: per-channel reductions, not the lean step's sums of products), the
+columns it holds fixed against the lighting model evaluated elsewhere, and ``ds.fit``
+with it against ``ds.fit`` without it, on scenes with one to three nonlinear
+parameters, several views and colored lights."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+
+import diffshade as ds
+from diffshade import _engine, _lean, _separable
+
+SPEC = "material.diffuse,material.specular,material.shininess"
+
+
+def sphere(size=48, shininess=25.0, light=None, **material):
+    m = dict(diffuse=(0.6, 0.4, 0.3), specular=(0.7, 0.6, 0.5), shininess=shininess)
+    m.update(material)
+    return ds.Scene(
+        viewport=ds.Viewport(size, size),
+        geometry=ds.Sphere(),
+        material=ds.Material(**m),
+        lights=[light or ds.Light(position=(1.0, 1.0, 1.0, 0.0))],
+    )
+
+
+def spot(exponent, kq=0.0):
+    return ds.Light(
+        position=(0.3, 0.4, 3.0, 1.0),
+        spot_direction=(-0.1, -0.13, -1.0),
+        spot_cutoff=40.0,
+        spot_exponent=exponent,
+        quadratic_attenuation=kq,
+    )
+
+
+def cases():
+    """(name, views (start, target), free): each a separable fit with a nonlinear part."""
+    white = sphere(shininess=25.0)
+    colored = sphere(
+        shininess=25.0,
+        light=ds.Light(
+            position=(1.0, 1.0, 1.0, 0.0), diffuse=(1.0, 0.6, 0.3), specular=(0.9, 1.0, 0.5)
+        ),
+    )
+    colored_start = sphere(
+        shininess=40.0,
+        light=ds.Light(
+            position=(1.0, 1.0, 1.0, 0.0), diffuse=(1.0, 0.6, 0.3), specular=(0.9, 1.0, 0.5)
+        ),
+        diffuse=(0.5, 0.5, 0.5),
+        specular=(0.4, 0.4, 0.4),
+    )
+    spot_truth = sphere(shininess=20.0, light=spot(6.0, 0.05))
+    spot_start = sphere(shininess=30.0, light=spot(3.0, 0.1), diffuse=(0.4, 0.4, 0.4))
+    two = [
+        (
+            sphere(shininess=35.0, light=ds.Light(position=p)),
+            np.asarray(ds.render(sphere(light=ds.Light(position=p)))),
+        )
+        for p in [(1.0, 1.0, 1.0, 0.0), (-1.0, 0.5, 1.0, 0.0)]
+    ]
+    return [
+        (
+            "white light",
+            [(sphere(shininess=40.0, diffuse=(0.5, 0.5, 0.5)), np.asarray(ds.render(white)))],
+            SPEC,
+        ),
+        ("colored light", [(colored_start, np.asarray(ds.render(colored)))], SPEC),
+        (
+            "spotlight, attenuation",
+            [(spot_start, np.asarray(ds.render(spot_truth)))],
+            SPEC + ",lights[0].spot_exponent,lights[0].quadratic_attenuation",
+        ),
+        ("two views", two, SPEC),
+    ]
+
+
+CASES = cases()
+IDS = [c[0] for c in CASES]
+
+
+def captured(views, free, monkeypatch):
+    """``ds.fit``'s lean solve's arguments for these views (the fit runs)."""
+    seen = []
+    real = _engine._solve_lean
+    monkeypatch.setattr(_engine, "_solve_lean", lambda *a: seen.append(a) or real(*a))
+    result = ds.fit(views, free)
+    assert seen, "the fit did not take the lean solve"
+    return seen[0], result
+
+
+def _nonlinear_start(problem, u0):
+    parts = _separable.split(problem.params, jnp.asarray(u0))
+    return jnp.concatenate(
+        [parts[k] for k in range(len(problem.params)) if k not in problem.linear]
+    )
+
+
+@pytest.mark.parametrize("case", CASES, ids=IDS)
+def test_the_reduced_sum_gradient_and_gauss_newton_matrix_are_the_separable_solves(
+    case, monkeypatch
+):
+    _, views, free = case
+    (problem, u0, _, _, shared), _ = captured(views, free, monkeypatch)
+    un = _nonlinear_start(problem, u0)
+
+    @jax.jit
+    def separable_rss(u):
+        r, _ = _separable._separable(u, problem)
+        return jnp.sum(r * r)
+
+    @jax.jit
+    def lean(u):
+        return _lean.reduced(u, (problem, _lean.constants(problem, un, shared)))
+
+    for u in [un, un * 0.8 + 0.05]:
+        f, (g, H, theta) = lean(u)
+        np.testing.assert_allclose(f, separable_rss(u), rtol=1e-9)
+        np.testing.assert_allclose(
+            theta, _separable._separable(u, problem)[1], rtol=1e-9, atol=1e-12
+        )
+        h = 1e-5 * jnp.maximum(jnp.abs(u), 1.0)
+        E = jnp.eye(u.shape[0], dtype=u.dtype)
+        fd_g = jnp.stack(
+            [
+                (separable_rss(u + h[a] * E[a]) - separable_rss(u - h[a] * E[a])) / (2 * h[a])
+                for a in range(len(u))
+            ]
+        )
+        np.testing.assert_allclose(g, fd_g, rtol=1e-5, atol=1e-7 * float(f + 1))
+        # Gauss-Newton's matrix, 2 J^T J, with J by central differences of the separable
+        # solve's residuals (the colors solved again at each point).
+        resid = jax.jit(lambda x: _separable._separable(x, problem)[0])
+        J = jnp.stack(
+            [(resid(u + h[a] * E[a]) - resid(u - h[a] * E[a])) / (2 * h[a]) for a in range(len(u))],
+            axis=1,
+        )
+        np.testing.assert_allclose(
+            H, 2 * J.T @ J, rtol=1e-6, atol=1e-8 * float(jnp.max(jnp.abs(H)))
+        )
+
+
+@pytest.mark.parametrize("case", CASES, ids=IDS)
+def test_the_fixed_columns_do_not_move_and_the_others_do(case, monkeypatch):
+    """:func:`_lean.varying_columns` decides from the parameters' names; here the lighting
+    model says which columns change when the nonlinear parameters do. Every column that
+    moves must be among them (one held fixed that moves would be a wrong solve); the rule
+    may count one that does not (the spotlight's zero ambient, in the fixed rest)."""
+    _, views, free = case
+    (problem, u0, _, _, _), _ = captured(views, free, monkeypatch)
+    un = _nonlinear_start(problem, u0)
+    a = _lean._columns(un, problem)
+    b = _lean._columns(un * 1.3 + 0.02, problem)
+    moved = tuple(
+        j for j in range(len(a)) if not np.array_equal(np.asarray(a[j]), np.asarray(b[j]))
+    )
+    assert moved and set(moved) <= set(_lean.varying_columns(problem))
+    assert set(_lean.varying_columns(problem)) - set(moved) <= {len(a) - 1}
+
+
+@pytest.mark.parametrize("case", CASES, ids=IDS)
+def test_a_lean_fit_ends_where_the_general_solve_does(case, monkeypatch):
+    _, views, free = case
+    _, lean = captured(views, free, monkeypatch)
+    monkeypatch.setattr(_engine, "lean_applies", lambda *a: False)
+    general = ds.fit(views, free)
+    assert lean.status == general.status == "successful"
+    np.testing.assert_allclose(lean.values, general.values, rtol=1e-8, atol=1e-10)
+    assert lean.steps <= general.steps + 2
+
+
+def test_the_bases_share_their_channels_only_under_gray_lights(monkeypatch):
+    white = sphere(shininess=40.0, diffuse=(0.5, 0.5, 0.5))
+    target = np.asarray(ds.render(sphere()))
+    (problem, u0, _, _, shared), _ = captured(
+        [(white, np.clip(target, 0, 0.99))], SPEC, monkeypatch
+    )
+    assert shared
+    un = _nonlinear_start(problem, u0)
+    one = _lean.reduced(un, (problem, _lean.constants(problem, un, True)))
+    per_channel = _lean.reduced(un, (problem, _lean.constants(problem, un, False)))
+    for x, y in zip(jax.tree.leaves(one), jax.tree.leaves(per_channel), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-10)
+    _, views, free = CASES[1]  # a colored light
+    (problem, *_), _ = captured(views, free, monkeypatch)
+    assert not _lean.shares_channels(problem)
+
+
+def test_a_lean_solve_that_does_not_succeed_hands_over_to_the_general_one(monkeypatch):
+    _, views, free = CASES[0]
+    calls = []
+    real = _engine._solve_separable
+    monkeypatch.setattr(_engine, "_solve_separable", lambda *a: calls.append(a) or real(*a))
+    r = ds.fit(views, free, max_steps=2)
+    assert len(calls) >= 1 and r.status == "nonlinear_max_steps_reached"
+    # With room to finish, the lean solve alone.
+    calls.clear()
+    r = ds.fit(views, free)
+    assert calls == [] and r.status == "successful"
+
+
+def quadratic(y, args):
+    """A convex quadratic with its minimum at ``args``, gradient and Hessian included."""
+    A = jnp.array([[3.0, 1.0], [1.0, 2.0]])
+    d = y - args
+    return d @ A @ d, (2 * A @ d, 2 * A, jnp.zeros(1))
+
+
+@pytest.mark.parametrize("target", [(0.5, 2.0), (-1.0, 2.0)])
+def test_reduced_newton_ends_on_the_minimum_or_exactly_on_the_bound(target):
+    sol = optx.minimise(
+        quadratic,
+        _lean.ReducedNewton(rtol=1e-12, atol=1e-14),
+        jnp.array([3.0, 3.0]),
+        jnp.asarray(target),
+        {"lower": jnp.zeros(2)},
+        has_aux=True,
+        max_steps=50,
+        throw=False,
+    )
+    assert sol.result == optx.RESULTS.successful
+    if target[0] > 0:
+        np.testing.assert_allclose(sol.value, target, rtol=1e-12)
+    else:
+        # On the bound x = 0, the other coordinate minimizes along it: 2 - 1/2.
+        assert float(sol.value[0]) == 0.0
+        np.testing.assert_allclose(sol.value[1], 1.5, rtol=1e-10)
