@@ -458,8 +458,9 @@ class _Single:
                 self.problem, self._u(u), self.solver, self.max_steps, self.shared
             )
             spent = int(steps)
-        if not self.lean or int(code) != SUCCESSFUL:
-            # Where the lean solve does not end successfully: the solver's own solve.
+        if not self.lean or int(code) not in (SUCCESSFUL, MAX_STEPS):
+            # Where the lean solve fails (not where it used the steps allowed, which the
+            # general solve would too): the solver's own solve.
             theta, code, steps, valid, rss = _solve_separable(
                 self.problem, self._u(u), self.solver, self.max_steps
             )

@@ -1,28 +1,34 @@
-"""The lean separable solve: Newton's method on the sum of squares that the closed-form
-colors leave, from weighted sums over the pixels, without a residual Jacobian.
+"""The lean separable solve: Gauss-Newton on the problem that the closed-form colors
+leave, from sums of products over the pixels, without materializing the residuals'
+Jacobian.
 
 For nonlinear parameters ``u`` (shininess, spot exponent, attenuation, positions) the
 image is ``b(u) + sum_k B_k(u) theta_k`` (:mod:`._separable`), and the colors ``theta``
 are the nonnegative least-squares solution for each channel. With the columns
 ``X = [B_1 .. B_K, z]`` (``z = target - b``) and ``c = [theta, -1]``, the residual is
-``rho = X c`` and the reduced objective ``f(u) = sum w rho^2``. At the colors' optimum
-(on its support ``S``, ``theta`` fixed at 0 off it) the derivatives of ``f`` are, by
-the envelope theorem:
+``rho = X c`` and the reduced objective ``f(u) = sum w rho^2``. On the colors' support
+``S`` (``theta`` fixed at 0 off it) they change with ``u`` as ``dtheta_a = -G_SS^-1
+q_a``, with ``G = B^T W B`` and ``q_a[k] = sum w (dB_ak rho + B_k drho_a)``,
+``drho_a = dX_a c`` (the colors held). The reduced residuals' Jacobian is then
+``J_a = drho_a + B dtheta_a``, and a step needs:
 
-- ``df/du_a = 2 sum w rho drho_a``, with ``drho_a = dX_a c`` (the colors held);
-- ``d2f/du_a du_b = 2 sum w (rho d2rho_ab + drho_a drho_b) - 2 q_a^T G_SS^-1 q_b``,
-  ``q_a[k] = sum w (dB_ak rho + B_k drho_a)`` for ``k`` in ``S`` and ``G = B^T W B``.
+- ``J^T W J`` (Gauss-Newton's matrix), from the sums of products of the varying columns
+  and their tangents against all columns and tangents, one small product per step;
+- ``f`` and the gradient ``2 J^T W rho`` from the residuals themselves: from the sums,
+  they cancel to rounding where the residuals are small (a solve that stalls short of
+  the precision the image allows).
 
-So a step needs the columns, their first and second derivatives in ``u`` (nested
-forward mode through the lighting model), and a few reductions over the pixels: no
-``(n, p)`` Jacobian, no QR. The columns that no nonlinear parameter reaches (the
-diffuse basis when only the shininess is free) are evaluated once per solve, with their
-products; a step evaluates and reduces only the others (:func:`varying_columns`).
+So a step needs the columns and their first derivatives in ``u`` (forward mode
+through the lighting model): no ``(n, p)`` Jacobian, no QR. The columns that no
+nonlinear parameter reaches (the diffuse basis when only the shininess is free) are
+evaluated once per solve, with their products (:func:`varying_columns`); under gray
+lights one basis image serves every channel (:func:`shares_channels`).
 
-:class:`ReducedNewton` is the optimistix minimiser that takes these steps: Newton's
-method with Levenberg-Marquardt damping and the bounds of
+:class:`ReducedGaussNewton` is the optimistix minimiser that takes these steps, with the
+damping, bounds, gain ratio and stopping rule of
 :class:`~diffshade._solver.BoundedLevenbergMarquardt` (a parameter can end exactly on
-its bound), its gain ratio and Nielsen's damping update.
+its bound). ``ds.fit`` takes it for its separable phase (see :func:`applies`) and the
+general separable solve where it does not end successfully.
 """
 
 from __future__ import annotations
@@ -41,8 +47,8 @@ from ._problem import _lower, _natural, _Problem, _residuals, _sum_of_squares
 from ._separable import NNLS_MAX_COLORS, _assemble, _bases, _owner_of_part, _spd_solve, nnls_solve
 from ._solver import _lower as _lower_option
 
-# A lean solve for at most this many nonlinear parameters (its second derivatives are
-# ``m^2`` tangent images).
+# A lean solve for at most this many nonlinear parameters (each adds a tangent image
+# per varying column to every step's product; more go to the general solve).
 MAX_NONLINEAR = 3
 
 
@@ -188,10 +194,10 @@ def constants(problem: _Problem, u0: jax.Array, shared: bool) -> Constants:
 
 def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, tuple]:
     """The reduced objective at ``u`` (the nonlinear parameters, solved space), with its
-    gradient, its Hessian and the closed-form colors there (color k's channels, in
-    order), all from one product per step: the varying columns and their first and
-    second derivatives (rows) against every column and the first derivatives, summed
-    over the pixels with the weights."""
+    gradient, Gauss-Newton's matrix and the closed-form colors there (color k's
+    channels, in order): the sums from one product per step (the varying columns and
+    their tangents, weighted, against every column and the tangents), the sum of
+    squares and the gradient from the residuals."""
     problem, const = args
     K = len(problem.linear)
     C = problem.views[0].target.shape[-1]
@@ -328,14 +334,14 @@ class _State(eqx.Module):
     aux: Any
 
 
-class ReducedNewton(optx.AbstractMinimiser):
-    """Newton's method for a function that returns its own gradient and Hessian (``fn``
-    gives ``(f, (g, H, ...))``), with lower bounds (``options={"lower": ...}``, as for
-    :class:`~diffshade._solver.BoundedLevenbergMarquardt`), Levenberg-Marquardt damping
-    (``(H + lambda |diag H|) s = -g``; a scaled gradient step where that matrix is not
-    positive definite), the gain ratio against the quadratic model and Nielsen's damping
-    update. Stops as that solver does: when an accepted step, or the next proposal,
-    changes ``y`` by less than ``atol + rtol * |y|``."""
+class ReducedGaussNewton(optx.AbstractMinimiser):
+    """Damped Gauss-Newton for a function that returns its own gradient and Gauss-Newton
+    matrix (``fn`` gives ``(f, (g, H, ...))``), with lower bounds
+    (``options={"lower": ...}``), Marquardt's damping ``(H + lambda diag H) s = -g``,
+    the gain ratio against the quadratic model and Nielsen's damping update, as
+    :class:`~diffshade._solver.BoundedLevenbergMarquardt` does on residuals. Stops when
+    an accepted step, or the next proposal, changes ``y`` by less than
+    ``atol + rtol * |y|``."""
 
     rtol: float
     atol: float
@@ -408,7 +414,9 @@ class ReducedNewton(optx.AbstractMinimiser):
         )
         aux = jax.tree.map(keep, aux_t, state.aux)
         nxt = self._propose(y_n, H_n, g_n, lam, lower)
-        terminate = (accept & (self._small(y_t, s) | self._small(y_n, nxt))) | (~accept & self._small(y_n, nxt) & (lam > 1e8))
+        terminate = (accept & (self._small(y_t, s) | self._small(y_n, nxt))) | (
+            ~accept & self._small(y_n, nxt) & (lam > 1e8)
+        )
         terminate = jnp.where(first, ~finite | self._small(y_n, nxt), terminate)
         new = _State(
             y=y_n,
@@ -439,7 +447,7 @@ class ReducedNewton(optx.AbstractMinimiser):
 def lean_solve(
     problem: _Problem, u0: jax.Array, rtol: float, atol: float, max_steps: int, shared: bool
 ):
-    """The separable solve by :class:`ReducedNewton` (see :func:`applies`): natural values,
+    """The separable solve by :class:`ReducedGaussNewton` (see :func:`applies`): natural values,
     the optimistix result, the steps, whether the closed form holds there and the
     (clamped) residuals' sum of squares, as ``_engine.separable_solve`` gives them."""
     nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
@@ -448,7 +456,7 @@ def lean_solve(
     lower = _lower([problem.params[k] for k in nonlinear], problem.log, u0.dtype)
     sol = optx.minimise(
         reduced,
-        ReducedNewton(rtol=rtol, atol=atol),
+        ReducedGaussNewton(rtol=rtol, atol=atol),
         un0,
         (problem, constants(problem, un0, shared)),
         {"lower": lower},

@@ -47,17 +47,18 @@ def capture_problem(ds, start, target, free):
     from diffshade import _engine  # noqa: PLC0415
 
     seen = []
-    program = _engine._solve_separable
+    program, lean = _engine._solve_separable, _engine.lean_applies
 
     def spy(*args):
         seen.append(args)
         return program(*args)
 
-    _engine._solve_separable = spy
+    # The general separable program: ``ds.fit`` takes its lean solve (``_lean``) first.
+    _engine._solve_separable, _engine.lean_applies = spy, lambda *a: False
     try:
         ds.fit((start, target), free)
     finally:
-        _engine._solve_separable = program
+        _engine._solve_separable, _engine.lean_applies = program, lean
     return seen[0]
 
 

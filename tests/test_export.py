@@ -49,29 +49,32 @@ def folder(tmp_path, monkeypatch):
 
 @pytest.fixture
 def traces(monkeypatch):
-    """How often the separable solve is traced (its body runs only while tracing)."""
+    """How often the separable solves (the lean one, and the general one) are traced
+    (their bodies run only while tracing)."""
     count = [0]
-    original = _engine.separable_solve
+    for name in ("separable_solve", "lean_solve"):
+        original = getattr(_engine, name)
 
-    def counted(*args, **kw):
-        count[0] += 1
-        return original(*args, **kw)
+        def counted(*args, original=original, **kw):
+            count[0] += 1
+            return original(*args, **kw)
 
-    monkeypatch.setattr(_engine, "separable_solve", counted)
+        monkeypatch.setattr(_engine, name, counted)
     return count
 
 
 @pytest.fixture
 def problems(monkeypatch):
-    """The problems that the fits' separable solves are called with."""
+    """The problems that the fits' separable solves (lean or general) are called with."""
     seen = []
-    original = _engine._solve_separable
+    for name in ("_solve_lean", "_solve_separable"):
+        original = getattr(_engine, name)
 
-    def recorded(problem, *args):
-        seen.append(problem)
-        return original(problem, *args)
+        def recorded(problem, *args, original=original):
+            seen.append(problem)
+            return original(problem, *args)
 
-    monkeypatch.setattr(_engine, "_solve_separable", recorded)
+        monkeypatch.setattr(_engine, name, recorded)
     return seen
 
 
@@ -88,7 +91,7 @@ def test_a_later_process_runs_the_exported_programs_without_tracing(folder, trac
     _export.enable(folder)
     first = fit()
     names = sorted(p.name.split("-")[0] for p in folder.iterdir())
-    assert names == ["solve_separable", "summarize"]
+    assert names == ["solve_lean", "summarize"]
     # Another process: nothing of this one's exports in memory. (The programs read back
     # are new functions to jit: their compiled code comes from JAX's persistent cache,
     # not from this process's jit caches, which need no clearing.)
@@ -111,7 +114,8 @@ def test_a_problem_of_another_structure_gets_its_own_program(folder):
     # of its own problem: the truth recovered, or the limit reached.
     blinn, phong, few = fit("blinn"), fit("phong"), fit("blinn", max_steps=2)
     names = [p.name.split("-")[0] for p in folder.iterdir()]
-    assert names.count("solve_separable") == 3
+    assert names.count("solve_lean") == 3
+    assert names.count("solve_separable") == 0  # the lean solve took each
     assert names.count("summarize") == 2  # the problem's structure: Blinn's or Phong's
     for got in (blinn, phong):
         assert got.status == "successful"
@@ -122,7 +126,7 @@ def test_a_problem_of_another_structure_gets_its_own_program(folder):
 @pytest.mark.parametrize("damage", ["truncated", "one byte changed", "another key's file"])
 def test_a_damaged_file_is_exported_anew(folder, traces, damage):
     first = fit()
-    solve = next(folder.glob("solve_separable-*"))
+    solve = next(folder.glob("solve_lean-*"))
     data = solve.read_bytes()
     if damage == "truncated":  # as a full disk might leave it
         solve.write_bytes(data[: len(data) // 2])
@@ -131,7 +135,7 @@ def test_a_damaged_file_is_exported_anew(folder, traces, damage):
         solve.write_bytes(data[:k] + bytes([data[k] ^ 1]) + data[k + 1 :])
     else:  # a valid file of the Phong problem, under this problem's name
         fit("phong")
-        phong = next(p for p in folder.glob("solve_separable-*") if p != solve)
+        phong = next(p for p in folder.glob("solve_lean-*") if p != solve)
         solve.write_bytes(phong.read_bytes())
     _export._RUNS.clear()
     before = traces[0]
@@ -206,7 +210,7 @@ def test_enable_cache_keeps_compiled_code_and_exports_in_one_folder(
     assert _export.folder() == tmp_path / "c" / "exported"
     r = fit()
     kept = sorted(p.name.split("-")[0] for p in (tmp_path / "c" / "exported").iterdir())
-    assert kept == ["solve_separable", "summarize"] and r.status == "successful"
+    assert kept == ["solve_lean", "summarize"] and r.status == "successful"
     # Without a folder: the commands' ($DIFFSHADE_CACHE, else under $XDG_CACHE_HOME).
     monkeypatch.setenv("DIFFSHADE_CACHE", str(tmp_path / "d"))
     assert ds.enable_cache() == tmp_path / "d" and _export.folder() == tmp_path / "d" / "exported"

@@ -117,9 +117,10 @@ def test_a_saturated_gouraud_highlight_goes_on_with_the_plain_solve(glut_target,
     result, without a second separable solve from a shininess scan (it would end at the
     same clamp). By default ("auto") such a mesh is solved per vertex, plainly."""
     s, img = glut_target
-    calls = []
-    real = _engine._solve_separable
-    monkeypatch.setattr(_engine, "_solve_separable", lambda *a: calls.append(a) or real(*a))
+    calls = []  # the separable solves, lean or general
+    for name in ("_solve_lean", "_solve_separable"):
+        real = getattr(_engine, name)
+        monkeypatch.setattr(_engine, name, lambda *a, real=real: calls.append(a) or real(*a))
     start = lecture(
         ds.Material(diffuse=(0.7, 0.35, 0.6), specular=(0.6, 0.8, 1.3), shininess=40.0),
         geometry=s.geometry,
@@ -472,7 +473,7 @@ def test_fit_command(tmp_path, target, capsys):
     # ... and the solve and report programs the first exported (``_export``), read back
     # instead of traced: the same programs, the same numbers.
     kept = sorted(p.name.split("-")[0] for p in (tmp_path / "cache" / "exported").iterdir())
-    assert kept == ["solve_separable", "summarize"]
+    assert kept == ["solve_lean", "summarize"]
     assert (again["params"], again["stderr"]) == (out["params"], out["stderr"])
     # The table and an error, in-process (the command's own entry point: no third and
     # fourth process to start and compile in).

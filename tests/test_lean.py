@@ -193,17 +193,26 @@ def test_the_bases_share_their_channels_only_under_gray_lights(monkeypatch):
     assert not _lean.shares_channels(problem)
 
 
-def test_a_lean_solve_that_does_not_succeed_hands_over_to_the_general_one(monkeypatch):
-    _, views, free = CASES[0]
+def test_a_lean_solve_that_fails_hands_over_to_the_general_one(monkeypatch):
+    """A step limit ends the lean solve as it would the general one (no second solve);
+    a failure (here injected: a result that is not finite) hands over to the general
+    solve, from the start."""
+    views = [(sphere(size=40, shininess=40.0), np.asarray(ds.render(sphere(size=40))))]
     calls = []
     real = _engine._solve_separable
     monkeypatch.setattr(_engine, "_solve_separable", lambda *a: calls.append(a) or real(*a))
-    r = ds.fit(views, free, max_steps=2)
-    assert len(calls) >= 1 and r.status == "nonlinear_max_steps_reached"
-    # With room to finish, the lean solve alone.
-    calls.clear()
-    r = ds.fit(views, free)
-    assert calls == [] and r.status == "successful"
+    r = ds.fit(views, SPEC, max_steps=2)
+    assert calls == [] and r.status == "nonlinear_max_steps_reached" and r.steps == 2
+    lean = _engine.lean_solve
+
+    def failing(*args):
+        theta, _, steps, valid, rss = lean(*args)
+        return theta * jnp.nan, optx.RESULTS.nonfinite, steps, valid & False, rss
+
+    monkeypatch.setattr(_engine, "lean_solve", failing)
+    r = ds.fit(views, SPEC, max_steps=41)  # a new program, traced with the failure
+    assert len(calls) == 1 and r.status == "successful"
+    np.testing.assert_allclose(r.values, [0.6, 0.4, 0.3, 0.7, 0.6, 0.5, 25.0], rtol=1e-8)
 
 
 def quadratic(y, args):
@@ -217,7 +226,7 @@ def quadratic(y, args):
 def test_reduced_newton_ends_on_the_minimum_or_exactly_on_the_bound(target):
     sol = optx.minimise(
         quadratic,
-        _lean.ReducedNewton(rtol=1e-12, atol=1e-14),
+        _lean.ReducedGaussNewton(rtol=1e-12, atol=1e-14),
         jnp.array([3.0, 3.0]),
         jnp.asarray(target),
         {"lower": jnp.zeros(2)},
