@@ -464,7 +464,7 @@ class _Single:
             theta, code, steps, valid, rss = _solve_separable(
                 self.problem, self._u(u), self.solver, self.max_steps
             )
-            steps = steps + spent
+            steps = np.asarray(steps) + spent  # on the host: no program for a sum
         out = _rows(theta, code, steps, valid)
         self._rss_at[out[0][0].tobytes()] = float(rss)
         return out

@@ -83,6 +83,13 @@ def cases():
 
 
 CASES = cases()
+DEFAULT = [0.6, 0.4, 0.3, 0.7, 0.6, 0.5, 25.0]
+TRUTHS = {
+    "white light": DEFAULT,
+    "colored light": DEFAULT,
+    "spotlight, attenuation": [0.6, 0.4, 0.3, 0.7, 0.6, 0.5, 20.0, 6.0, 0.05],
+    "two views": DEFAULT,
+}
 IDS = [c[0] for c in CASES]
 
 
@@ -167,13 +174,36 @@ def test_the_fixed_columns_do_not_move_and_the_others_do(case, monkeypatch):
 
 @pytest.mark.parametrize("case", CASES, ids=IDS)
 def test_a_lean_fit_ends_where_the_general_solve_does(case, monkeypatch):
+    """Both to the precision float64 reaches on these noise-free targets (the general
+    solve: 1e-13; a lean solve whose gradient came from the sums alone stalled at 4e-11
+    on the spotlight)."""
     _, views, free = case
     _, lean = captured(views, free, monkeypatch)
     monkeypatch.setattr(_engine, "lean_applies", lambda *a: False)
     general = ds.fit(views, free)
     assert lean.status == general.status == "successful"
-    np.testing.assert_allclose(lean.values, general.values, rtol=1e-8, atol=1e-10)
+    # Both stop where the next step would change the parameters by less than the
+    # solver's rtol (1e-10): as close to the truth, by the problem's conditioning.
+    for r in (lean, general):
+        np.testing.assert_allclose(r.values, TRUTHS[case[0]], rtol=1e-9)
     assert lean.steps <= general.steps + 2
+
+
+@pytest.mark.parametrize("case", CASES, ids=IDS)
+def test_at_the_truth_the_lean_step_is_nothing(case, monkeypatch):
+    """At the truth of a noise-free target the Gauss-Newton step must vanish to rounding.
+    The colors from the sums are off by their rounding there; a gradient taken as if they
+    were exact (the envelope theorem's) points off by as much, and the solve stalls short
+    of the truth (4e-11 on the spotlight)."""
+    _, views, free = case
+    (problem, u0, _, _, shared), _ = captured(views, free, monkeypatch)
+    truth = jnp.asarray(TRUTHS[case[0]])
+    u = _nonlinear_start(problem, truth)
+    _, (g, H, _) = jax.jit(
+        lambda x: _lean.reduced(x, (problem, _lean.constants(problem, x, shared)))
+    )(u)
+    step = jnp.linalg.solve(H, g)
+    assert float(jnp.max(jnp.abs(step) / jnp.abs(u))) <= 1e-13
 
 
 def test_the_bases_share_their_channels_only_under_gray_lights(monkeypatch):
