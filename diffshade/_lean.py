@@ -102,11 +102,12 @@ def applies(problem: _Problem, dtype: Any) -> bool:
 
 
 def shares_channels(problem: _Problem) -> bool:
-    """Whether the closed-form colors' bases are the same in every channel, and so are the
-    weights (host arrays, as ``ds.fit`` holds them): each basis is then one image, not
-    one per channel. A basis's channels come from the fixed color that multiplies the
-    free one in each of its parts (a material color's light's, a light color's
-    material's), so those must be gray; a view's fixed rest may have any color. Needs
+    """Whether the closed-form colors' bases are the same in every channel: each basis is
+    then one image, not one per channel (the weights may still differ by channel, as
+    where a saturated channel is left out). A basis's channels come from the fixed
+    color that multiplies the free one in each of its parts (a material color's
+    light's, a light color's material's), so those must be gray; a view's fixed rest
+    may have any color. Needs
     the target less that rest to be all that varies by channel: no nonlinear parameter
     may change the rest."""
     C = problem.views[0].target.shape[-1]
@@ -118,9 +119,6 @@ def shares_channels(problem: _Problem) -> bool:
     linear = [problem.params[k] for k in problem.linear]
     names = {p.name for p in linear}
     for v in problem.views:
-        w = np.asarray(v.sqrt_w)
-        if w.ndim == 2 and w.shape[-1] > 1 and np.any(w != w[:, :1]):
-            return False
         scene = v.scene
         partners = {"material.ambient": [scene.light_model.ambient]}
         partners["light_model.ambient"] = [scene.material.ambient]
@@ -149,15 +147,11 @@ def _columns(u: jax.Array, problem: _Problem, shared: bool = False) -> list[jax.
     return [jnp.concatenate([cols[j] for cols in per_view]) for j in range(K + 1)]
 
 
-def _weights(problem: _Problem, shared: bool) -> jax.Array:
-    """Each residual's weight (the square of its root): ``(N, C)``, or ``(N,)``."""
-    out = []
-    for v in problem.views:
-        w = jnp.asarray(v.sqrt_w) ** 2
-        out.append(
-            w.reshape(w.shape[0], -1)[:, 0] if shared else jnp.broadcast_to(w, v.target.shape)
-        )
-    return jnp.concatenate(out)
+def _weights(problem: _Problem) -> jax.Array:
+    """Each residual's weight (the square of its root), ``(N, C)``."""
+    return jnp.concatenate(
+        [jnp.broadcast_to(jnp.asarray(v.sqrt_w) ** 2, v.target.shape) for v in problem.views]
+    )
 
 
 class Constants(eqx.Module):
@@ -168,6 +162,14 @@ class Constants(eqx.Module):
     fixed: list[jax.Array]  # the columns that do not vary, in order
     sums: jax.Array  # (pairs of them, C)
     shared: bool = eqx.field(static=True)
+
+
+def _pixel_sum(x: jax.Array) -> jax.Array:
+    """``x`` summed over its pixels (the axis before the channels): as a product with a
+    vector of ones, which XLA's CPU backend vectorizes (its column reductions run one
+    dependent addition per element: 55 us for ``(5720, 3)`` float64 against 7 us)."""
+    ones = jnp.ones(x.shape[-2], x.dtype)
+    return jnp.einsum("n,...nc->...c", ones, x)
 
 
 def _pairs(n: int) -> list[tuple[int, int]]:
@@ -183,11 +185,10 @@ def constants(problem: _Problem, u0: jax.Array, shared: bool) -> Constants:
     C = problem.views[0].target.shape[-1]
     vary = varying_columns(problem)
     cols = _columns(u0, problem, shared)
-    w = _weights(problem, shared)
+    w = _weights(problem)
     fixed = [cols[j] for j in range(K + 1) if j not in vary]
     full = [_per_channel(x, C) for x in fixed]
-    wc = _per_channel(w, C)
-    sums = [jnp.sum(wc * full[i] * full[j], axis=0) for i, j in _pairs(len(fixed))]
+    sums = [_pixel_sum(w * full[i] * full[j]) for i, j in _pairs(len(fixed))]
     sums = jnp.stack(sums) if sums else jnp.zeros((0, C), u0.dtype)
     return Constants(w, fixed, sums, shared)
 
@@ -223,18 +224,15 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     col_list = [*cols, *(dV[i][a] for a in range(m) for i in range(v))]
     col_at = [*x_at, *(d_at[a, j] for a in range(m) for j in vary)]
     w = const.w
-    R = jnp.stack(rows) * w  # (r, N[, C])
-    if const.shared:
+    if const.shared:  # rows and columns (N,) but the target's, weights (N, C)
+        R = jnp.stack(rows)[:, :, None] * w  # (r, N, C)
         shared_cols = [q for q, at in zip(col_list, col_at, strict=True) if at != K]
         shared_at = [at for at in col_at if at != K]
-        prod = R @ jnp.stack(shared_cols).T  # (r, q)
-        prod_z = R @ cols[K]  # (r, C)
-        at = np.array(shared_at)
-        blocks = [
-            (prod[:, :, None] * jnp.ones(C, u.dtype), at),
-            (prod_z[:, None, :], np.array([K])),
-        ]
+        prod = jnp.einsum("rnc,qn->rqc", R, jnp.stack(shared_cols))
+        prod_z = jnp.einsum("rnc,nc->rc", R, cols[K])
+        blocks = [(prod, np.array(shared_at)), (prod_z[:, None, :], np.array([K]))]
     else:
+        R = jnp.stack(rows) * w  # (r, N, C)
         blocks = [(jnp.einsum("rnc,qnc->rqc", R, jnp.stack(col_list)), np.array(col_at))]
     gamma = jnp.zeros((S, S, C), u.dtype)
     ra = np.array(row_at)
@@ -296,7 +294,7 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     if const.shared:
         b_rho = jnp.stack(cols[:K]) @ w_rho  # (K, C)
     else:
-        b_rho = jnp.stack([jnp.sum(cols[k] * w_rho, axis=0) for k in range(K)])
+        b_rho = _pixel_sum(jnp.stack(cols[:K]) * w_rho)
     grad = grad - 2 * jnp.einsum("kac,kc->a", sol, jnp.where(jnp.stack(on), b_rho, 0.0))
     # Gauss-Newton: J_a = drho_a - B sol_a (the reduced residuals' Jacobian), and
     # J^T W J from the same sums (B^T W drho_b is g1's color rows).
@@ -304,20 +302,9 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     cross = jnp.einsum("kac,bkc->ab", sol, g1[:, :K])
     H = jnp.einsum("asc,bsc->ab", e1, g1) - cross - cross.T
     H = 2 * (H + jnp.einsum("kac,klc,lbc->ab", sol, Gk, sol))
-    return f, (grad, 0.5 * (H + H.T), jnp.concatenate(theta))
-
-
-def linear_residuals(u: jax.Array, problem: _Problem, theta_l: jax.Array) -> jax.Array:
-    """The weighted residuals of the unclamped image with the colors ``theta_l`` (as
-    ``_separable`` gives them)."""
-    K = len(problem.linear)
-    cols = _columns(u, problem)
-    theta = theta_l.reshape(K, -1)
-    rho = sum(cols[k] * theta[k] for k in range(K)) - cols[K]
-    sqrt_w = jnp.concatenate(
-        [jnp.broadcast_to(jnp.asarray(v.sqrt_w), v.target.shape) for v in problem.views]
-    )
-    return (sqrt_w * rho).reshape(-1)
+    # The weighted residuals as ``_separable`` gives them (for the closed form's check).
+    linear = (jnp.sqrt(_per_channel(w, C)) * rho).reshape(-1)
+    return f, (grad, 0.5 * (H + H.T), jnp.concatenate(theta), linear)
 
 
 class _State(eqx.Module):
@@ -465,8 +452,7 @@ def lean_solve(
         throw=False,
     )
     un = sol.value
-    _, _, theta_l = sol.aux
-    linear_res = linear_residuals(un, problem, theta_l)
+    _, _, theta_l, linear_res = sol.aux
     theta = _assemble(problem, un, theta_l)
     clamped = _residuals(theta, problem)
     rss = _sum_of_squares(clamped)

@@ -128,7 +128,10 @@ def test_the_reduced_sum_gradient_and_gauss_newton_matrix_are_the_separable_solv
         return _lean.reduced(u, (problem, _lean.constants(problem, un, shared)))
 
     for u in [un, un * 0.8 + 0.05]:
-        f, (g, H, theta) = lean(u)
+        f, (g, H, theta, linear) = lean(u)
+        np.testing.assert_allclose(
+            linear, _separable._separable(u, problem)[0], rtol=1e-9, atol=1e-12
+        )
         np.testing.assert_allclose(f, separable_rss(u), rtol=1e-9)
         np.testing.assert_allclose(
             theta, _separable._separable(u, problem)[1], rtol=1e-9, atol=1e-12
@@ -199,7 +202,7 @@ def test_at_the_truth_the_lean_step_is_nothing(case, monkeypatch):
     (problem, u0, _, _, shared), _ = captured(views, free, monkeypatch)
     truth = jnp.asarray(TRUTHS[case[0]])
     u = _nonlinear_start(problem, truth)
-    _, (g, H, _) = jax.jit(
+    _, (g, H, _, _) = jax.jit(
         lambda x: _lean.reduced(x, (problem, _lean.constants(problem, x, shared)))
     )(u)
     step = jnp.linalg.solve(H, g)
