@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ._geometry import Fragments
 from ._params import Param, split
 from ._problem import _lower, _natural, _Problem, _residuals, _sum_of_squares
 from ._separable import NNLS_MAX_COLORS, _assemble, _bases, _owner_of_part, _spd_solve, nnls_solve
@@ -302,9 +303,8 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     cross = jnp.einsum("kac,bkc->ab", sol, g1[:, :K])
     H = jnp.einsum("asc,bsc->ab", e1, g1) - cross - cross.T
     H = 2 * (H + jnp.einsum("kac,klc,lbc->ab", sol, Gk, sol))
-    # The weighted residuals as ``_separable`` gives them (for the closed form's check).
-    linear = (jnp.sqrt(_per_channel(w, C)) * rho).reshape(-1)
-    return f, (grad, 0.5 * (H + H.T), jnp.concatenate(theta), linear)
+    # The unclamped image less the target, for the closed form's check.
+    return f, (grad, 0.5 * (H + H.T), jnp.concatenate(theta), rho)
 
 
 class _State(eqx.Module):
@@ -431,6 +431,18 @@ class ReducedGaussNewton(optx.AbstractMinimiser):
         return y, aux, {}
 
 
+def _clamps_the_sum(problem: _Problem) -> bool:
+    """Whether every view's image is its terms' sum clamped to [0, 1] pixel by pixel
+    (fragments of an analytic shape, GL_SINGLE_COLOR, the clamp on): not footprints
+    (a pixel averages clamped samples) nor meshes (clamped vertex colors interpolated)."""
+    return all(
+        type(v.frags) is Fragments
+        and v.scene.clamp
+        and v.scene.light_model.color_control == "single_color"
+        for v in problem.views
+    )
+
+
 def lean_solve(
     problem: _Problem, u0: jax.Array, rtol: float, atol: float, max_steps: int, shared: bool
 ):
@@ -452,9 +464,19 @@ def lean_solve(
         throw=False,
     )
     un = sol.value
-    _, _, theta_l, linear_res = sol.aux
+    _, _, theta_l, rho = sol.aux
     theta = _assemble(problem, un, theta_l)
-    clamped = _residuals(theta, problem)
+    sqrt_w = jnp.concatenate(
+        [jnp.broadcast_to(jnp.asarray(v.sqrt_w), v.target.shape) for v in problem.views]
+    )
+    linear_res = (sqrt_w * rho).reshape(-1)  # as ``_separable`` gives them
+    if _clamps_the_sum(problem):
+        # The image is the clamped sum of the terms, pixel by pixel: its residuals
+        # follow from the unclamped ones without lighting the scene again.
+        target = jnp.concatenate([jnp.asarray(v.target) for v in problem.views])
+        clamped = (sqrt_w * (jnp.clip(target + rho, 0.0, 1.0) - target)).reshape(-1)
+    else:
+        clamped = _residuals(theta, problem)
     rss = _sum_of_squares(clamped)
     gap = jnp.max(jnp.abs(clamped - linear_res))
     tol = 100 * jnp.finfo(theta.dtype).eps * (1 + jnp.max(jnp.abs(clamped)))

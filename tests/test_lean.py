@@ -128,9 +128,10 @@ def test_the_reduced_sum_gradient_and_gauss_newton_matrix_are_the_separable_solv
         return _lean.reduced(u, (problem, _lean.constants(problem, un, shared)))
 
     for u in [un, un * 0.8 + 0.05]:
-        f, (g, H, theta, linear) = lean(u)
+        f, (g, H, theta, rho) = lean(u)
+        sqrt_w = np.concatenate([np.broadcast_to(v.sqrt_w, v.target.shape) for v in problem.views])
         np.testing.assert_allclose(
-            linear, _separable._separable(u, problem)[0], rtol=1e-9, atol=1e-12
+            (sqrt_w * rho).reshape(-1), _separable._separable(u, problem)[0], rtol=1e-9, atol=1e-12
         )
         np.testing.assert_allclose(f, separable_rss(u), rtol=1e-9)
         np.testing.assert_allclose(
@@ -207,6 +208,26 @@ def test_at_the_truth_the_lean_step_is_nothing(case, monkeypatch):
     )(u)
     step = jnp.linalg.solve(H, g)
     assert float(jnp.max(jnp.abs(step) / jnp.abs(u))) <= 1e-13
+
+
+def test_where_the_clamp_acts_at_the_solution_the_plain_solve_finishes(monkeypatch):
+    """A highlight clipped at 1 and kept in the fit: the unclamped image overshoots it, so
+    the closed form does not hold there. The lean solve must say so from the clamped sum
+    of its unclamped image, as the lighting model's own clamped residuals do, and the fit
+    go on with the plain solve, to the same result as without the lean solve."""
+    truth = sphere(shininess=25.0, specular=(1.0, 1.0, 1.0), diffuse=(0.7, 0.5, 0.4))
+    views = [(sphere(shininess=40.0), np.asarray(ds.render(truth)))]
+    assert np.max(views[0][1]) == 1.0  # the clamp acts
+    seen = []
+    real = _engine._solve_lean
+    monkeypatch.setattr(_engine, "_solve_lean", lambda *a: seen.append(a) or real(*a))
+    lean = ds.fit(views, SPEC, exclude_saturated=False)
+    assert seen and _lean._clamps_the_sum(seen[0][0])
+    monkeypatch.setattr(_engine, "lean_applies", lambda *a: False)
+    general = ds.fit(views, SPEC, exclude_saturated=False)
+    assert lean.method == general.method == "separable, then plain"
+    assert lean.status == general.status == "successful"
+    np.testing.assert_allclose(lean.values, general.values, rtol=1e-9)
 
 
 def test_the_bases_share_their_channels_only_under_gray_lights(monkeypatch):
