@@ -210,7 +210,11 @@ def bench_fit(d: dict[str, Any]) -> str:
     first, second = cache["first"]["compile_seconds"], cache["later"][0]["compile_seconds"]
     lm, fresh_fit_wall = fresh["minimal LM"], fresh["first ds.fit"]["wall_seconds"]
     rows = [
-        row("`ds.fit` default (bounded LM, separable)", "diffshade default fit", True),
+        row(
+            "`ds.fit` default (separable, lean Gauss-Newton)",
+            "diffshade default fit",
+            True,
+        ),
         row("plain bounded LM over all 7", "diffshade plain solve", True),
         row(
             "scipy `least_squares` lm, finite differences, NumPy renderer",
@@ -340,7 +344,7 @@ def bench_fit(d: dict[str, Any]) -> str:
             f"{cache['later_median_seconds'] - cache['jax_alone_median_seconds']:+.2f} s from a "
             "process that only imports JAX, equinox and optimistix and computes once "
             f"({cache['jax_alone_median_seconds']:.2f} s; the aim: at most +0.5 s; medians of "
-            f"{cache['runs']}). The separable solve (colors in closed form, the solver only on "
+            f"{cache['runs']}). The separable solve (colors in closed form, the lean solve only on "
             f"the shininess) takes {half_text} the plain solve. {call_text}{lean_text}"
             "The aims of the "
             "time-to-an-answer issue (20x scipy, 50x Adam, a first fit in a fresh process "

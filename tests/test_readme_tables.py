@@ -57,7 +57,7 @@ def test_a_changed_figure_changes_the_readme(results, capsys):
     capsys.readouterr()
     assert tables.main(["--check", "--readme", str(readme), "--results", str(out)]) == 1
     shown = capsys.readouterr().out
-    row = "| `ds.fit` default (bounded LM, separable) | {} ms, {} steps | 1.0x |"
+    row = "| `ds.fit` default (separable, lean Gauss-Newton) | {} ms, {} steps | 1.0x |"
     was = f"{default['seconds'] * 1e3:.1f}"
     assert "\n+" + row.format("12.3", default["steps"]) in shown
     assert "\n-" + row.format(was, default["steps"]) in shown
