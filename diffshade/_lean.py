@@ -47,6 +47,7 @@ from ._params import Param, split
 from ._problem import _lower, _natural, _Problem, _residuals, _sum_of_squares
 from ._separable import NNLS_MAX_COLORS, _assemble, _bases, _owner_of_part, _spd_solve, nnls_solve
 from ._solver import _lower as _lower_option
+from ._solver import damped_step, gain, stops
 
 # A lean solve for at most this many nonlinear parameters (each adds a tangent image
 # per varying column to every step's product; more go to the general solve).
@@ -335,21 +336,6 @@ class ReducedGaussNewton(optx.AbstractMinimiser):
     norm: Callable = optx.max_norm
     initial_damping: float = 1e-3
 
-    def _propose(self, y, H, g, lam, lower):
-        d = jnp.diag(H)
-        scale = jnp.max(d)
-        # Fixed: no effect on the objective, or on the bound and pushed outwards.
-        inert = d <= 1e-12 * scale + jnp.finfo(d.dtype).tiny
-        pinned = (y <= lower) & (g > 0)
-        free = ~(inert | pinned)
-        both = free[:, None] & free[None, :]
-        A = jnp.where(both, H + lam * jnp.diag(d), 0.0) + jnp.diag(jnp.where(free, 0.0, 1.0))
-        rhs = jnp.where(free, -g, 0.0)
-        L = jnp.linalg.cholesky(A)
-        s = jax.scipy.linalg.cho_solve((L, True), rhs)
-        s = jnp.where(free & jnp.all(jnp.isfinite(s)), s, 0.0)
-        return jnp.maximum(y + s, lower) - y
-
     def _small(self, y, s):
         return self.norm(s / (self.atol + self.rtol * jnp.abs(y))) < 1
 
@@ -381,17 +367,8 @@ class ReducedGaussNewton(optx.AbstractMinimiser):
         g_t, H_t = aux_t[0], aux_t[1]
         finite = jnp.isfinite(f_t) & jnp.all(jnp.isfinite(g_t)) & jnp.all(jnp.isfinite(H_t))
         predicted = -(state.g @ s + 0.5 * s @ (state.H @ s))
-        actual = state.f - f_t
-        rho = actual / jnp.where(predicted > 0, predicted, 1.0)
         first = state.count < 0
-        accept = first | (finite & (predicted > 0) & (f_t <= state.f) & (rho > 1e-4))
-        lam = jnp.where(
-            accept,
-            state.lam * jnp.maximum(1 / 3, 1 - (2 * rho - 1) ** 3),
-            state.lam * state.nu,
-        )
-        lam = jnp.where(first, state.lam, lam)
-        nu = jnp.where(accept, 2.0, 2 * state.nu).astype(state.nu.dtype)
+        accept, lam, nu = gain(state.f, f_t, predicted, finite, first, state.lam, state.nu)
         keep = lambda new, old: jnp.where(accept, new, old)
         y_n, f_n, g_n, H_n = (
             keep(y_t, state.y),
@@ -400,11 +377,8 @@ class ReducedGaussNewton(optx.AbstractMinimiser):
             keep(H_t, state.H),
         )
         aux = jax.tree.map(keep, aux_t, state.aux)
-        nxt = self._propose(y_n, H_n, g_n, lam, lower)
-        terminate = (accept & (self._small(y_t, s) | self._small(y_n, nxt))) | (
-            ~accept & self._small(y_n, nxt) & (lam > 1e8)
-        )
-        terminate = jnp.where(first, ~finite | self._small(y_n, nxt), terminate)
+        nxt = damped_step(y_n, H_n, g_n, lam, lower)
+        terminate = stops(accept, first, finite, self._small(y_t, s), self._small(y_n, nxt), lam)
         new = _State(
             y=y_n,
             f=f_n,

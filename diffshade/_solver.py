@@ -96,23 +96,7 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     initial_damping: float = 1e-3
 
     def _propose(self, y, H, g, lam, lower):
-        p = y.shape[0]
-        d = jnp.diag(H)
-        scale = jnp.max(d)
-        # Fixed: no effect on the residuals, or on the bound and pushed outwards.
-        inert = d <= 1e-12 * scale + jnp.finfo(d.dtype).tiny
-        pinned = (y <= lower) & (g > 0)
-        free = ~(inert | pinned)
-        both = free[:, None] & free[None, :]
-        A = jnp.where(both, H + lam * jnp.diag(d), 0.0) + jnp.diag(jnp.where(free, 0.0, 1.0))
-        rhs = jnp.where(free, -g, 0.0)
-        # A is symmetric positive definite on the free block (H is positive semidefinite,
-        # lam diag(H) > 0 there), the identity elsewhere.
-        L = jnp.linalg.cholesky(A)
-        s = jax.scipy.linalg.cho_solve((L, True), rhs)
-        s = jnp.where(free & jnp.all(jnp.isfinite(s)), s, 0.0)
-        del p
-        return jnp.maximum(y + s, lower) - y
+        return damped_step(y, H, g, lam, lower)
 
     def _small(self, y, s):
         return self.norm(s / (self.atol + self.rtol * jnp.abs(y))) < 1
@@ -157,17 +141,8 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         cost = 0.5 * jnp.sum(state.r**2)
         cost_t = 0.5 * jnp.sum(r_t**2)
         predicted = -(state.g @ s + 0.5 * s @ (state.H @ s))
-        rho = (cost - cost_t) / jnp.where(predicted > 0, predicted, 1.0)
         first = state.count < 0
-        accept = first | (finite & (predicted > 0) & (cost_t <= cost) & (rho > 1e-4))
-        # Nielsen's damping update (none after evaluating the start).
-        lam = jnp.where(
-            accept,
-            state.lam * jnp.maximum(1 / 3, 1 - (2 * rho - 1) ** 3),
-            state.lam * state.nu,
-        )
-        lam = jnp.where(first, state.lam, lam)
-        nu = jnp.where(accept, 2.0, 2 * state.nu).astype(state.nu.dtype)
+        accept, lam, nu = gain(cost, cost_t, predicted, finite, first, state.lam, state.nu)
         keep = lambda new, old: jnp.where(accept, new, old)
         y_n, r_n, H_n, g_n = (
             keep(y_t, state.y),
@@ -179,15 +154,7 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         nxt = self._propose(y_n, H_n, g_n, lam, lower)
         f_scale = self.atol + self.rtol * jnp.abs(state.r)
         cauchy = self._small(y_t, s) & (self.norm(jnp.abs(r_t - state.r) / f_scale) < 1)
-        # Stop after an accepted step that changed little, or when the next one would
-        # move nothing; a step that keeps being rejected with a negligible size (a
-        # minimum the linear model cannot improve on) also ends the solve.
-        terminate = (accept & (cauchy | self._small(y_n, nxt))) | (
-            ~accept & self._small(y_n, nxt) & (lam > 1e8)
-        )
-        # After the start's evaluation: stop where it is not finite, or where the first
-        # proposal is already negligible.
-        terminate = jnp.where(first, ~finite | self._small(y_n, nxt), terminate)
+        terminate = stops(accept, first, finite, cauchy, self._small(y_n, nxt), lam)
         count = state.count + 1
         budget = (options or {}).get("budget")
         spent = jnp.array(False) if budget is None else ~terminate & (count >= budget)
@@ -219,6 +186,48 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     def postprocess(self, fn, y, aux, args, options, state, tags, result):
         del fn, args, options, state, tags, result
         return y, aux, {}
+
+
+def damped_step(y, H, g, lam, lower):
+    """Marquardt's damped step from ``y`` for the quadratic model ``g``, ``H``, projected
+    onto the lower bounds: the unknowns without effect (a zero diagonal of ``H``) or on
+    their bound with the gradient pointing outwards stay; the others solve
+    ``(H + lam diag(H)) s = -g``."""
+    d = jnp.diag(H)
+    scale = jnp.max(d)
+    inert = d <= 1e-12 * scale + jnp.finfo(d.dtype).tiny
+    pinned = (y <= lower) & (g > 0)
+    free = ~(inert | pinned)
+    both = free[:, None] & free[None, :]
+    A = jnp.where(both, H + lam * jnp.diag(d), 0.0) + jnp.diag(jnp.where(free, 0.0, 1.0))
+    rhs = jnp.where(free, -g, 0.0)
+    # A is symmetric positive definite on the free block (H is positive semidefinite,
+    # lam diag(H) > 0 there), the identity elsewhere.
+    L = jnp.linalg.cholesky(A)
+    s = jax.scipy.linalg.cho_solve((L, True), rhs)
+    s = jnp.where(free & jnp.all(jnp.isfinite(s)), s, 0.0)
+    return jnp.maximum(y + s, lower) - y
+
+
+def gain(cost, cost_t, predicted, finite, first, lam, nu):
+    """Whether a step is taken (always after evaluating the start; else where the cost
+    fell by a fraction of what the model predicts: the gain ratio), and Nielsen's update
+    of the damping ``lam`` and its factor ``nu`` (none after evaluating the start)."""
+    rho = (cost - cost_t) / jnp.where(predicted > 0, predicted, 1.0)
+    accept = first | (finite & (predicted > 0) & (cost_t <= cost) & (rho > 1e-4))
+    new = jnp.where(accept, lam * jnp.maximum(1 / 3, 1 - (2 * rho - 1) ** 3), lam * nu)
+    new = jnp.where(first, lam, new)
+    return accept, new, jnp.where(accept, 2.0, 2 * nu).astype(nu.dtype)
+
+
+def stops(accept, first, finite, small_step, small_next, lam):
+    """Stop after an accepted step that changed little (``small_step``), or when the next
+    one would move nothing; a step that keeps being rejected with a negligible size (a
+    minimum the model cannot improve on) also ends the solve. After the start's
+    evaluation: stop where it is not finite, or where the first proposal is already
+    negligible."""
+    terminate = (accept & (small_step | small_next)) | (~accept & small_next & (lam > 1e8))
+    return jnp.where(first, ~finite | small_next, terminate)
 
 
 def _lower(options: dict | None, y: Any, y_flat: jax.Array) -> jax.Array:
