@@ -4,8 +4,9 @@ Question: on ``bench_fit``'s problem (a 128x128 analytic sphere, diffuse and spe
 RGB in closed form, the shininess the one nonlinear parameter), how fast is a step of
 Newton's method on the sum of squares that the closed-form colors explain, computed
 from weighted sums of the basis images and their first two derivatives in ``t = log n``
-(nested JVPs of diffshade's own lighting model), against the separable solve program
-that ``ds.fit`` runs? Two forms, each 5 steps in one program without a loop:
+(nested JVPs of diffshade's own lighting model), against the general separable solve
+program (the one ``ds.fit`` ran before its lean solve, ``diffshade._lean``, and still
+runs where that one fails)? Two forms, each 5 steps in one program without a loop:
 
 - **general**: per channel, one Gram matrix of the bases, their two derivatives and the
   target (``3K + 3`` columns over all residuals);
@@ -15,7 +16,7 @@ that ``ds.fit`` runs? Two forms, each 5 steps in one program without a loop:
   step only the varying basis and its derivatives, on its pixels.
 
 The colors are the unconstrained closed form (no bounds, no clamp): a prototype of the
-step, not of the solve's checks. Their runs alternate with ``ds.fit``'s separable
+step, not of the solve's checks. Their runs alternate with that general separable
 program, called on the same problem, so the ratios come from the same minutes.
 
 Run: ``python experiments/probe_lean_step.py [--size 128] [--repeat 30] [--out F.json]``.
