@@ -40,7 +40,7 @@ from ._problem import (
     _sum_of_squares,
     _unconstrained,
 )
-from ._separable import _assemble, _separable
+from ._separable import _assemble, _separable, closed_form_holds
 from ._solver import BoundedLevenbergMarquardt
 from ._status import RESULTS, names
 from ._status import codes as status_code
@@ -312,11 +312,7 @@ def separable_solve(
     # it in the program); others evaluate it again there.
     linear_res, theta_l = _separable(un, problem) if solved is None else solved
     theta = _assemble(problem, un, theta_l)
-    clamped = _residuals(theta, problem)
-    rss = _sum_of_squares(clamped)
-    gap = jnp.max(jnp.abs(clamped - linear_res))
-    tol = 100 * jnp.finfo(theta.dtype).eps * (1 + jnp.max(jnp.abs(clamped)))
-    valid = (jnp.min(theta_l) >= 0) & (gap <= tol) & jnp.all(jnp.isfinite(theta))
+    valid, rss = closed_form_holds(theta, theta_l, _residuals(theta, problem), linear_res)
     return theta, result, steps, valid, rss
 
 

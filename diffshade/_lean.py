@@ -44,10 +44,18 @@ import optimistix as optx
 
 from ._geometry import Fragments
 from ._params import Param, split
-from ._problem import _lower, _natural, _Problem, _residuals, _sum_of_squares
-from ._separable import NNLS_MAX_COLORS, _assemble, _bases, _owner_of_part, _spd_solve, nnls_solve
+from ._problem import _lower, _natural, _Problem, _residuals
+from ._separable import (
+    NNLS_MAX_COLORS,
+    _assemble,
+    _bases,
+    _owner_of_part,
+    _spd_solve,
+    closed_form_holds,
+    nnls_solve,
+)
+from ._solver import Damped, damped_step, gain, stops
 from ._solver import _lower as _lower_option
-from ._solver import damped_step, gain, stops
 
 # A lean solve for at most this many nonlinear parameters (each adds a tangent image
 # per varying column to every step's product; more go to the general solve).
@@ -149,10 +157,11 @@ def _columns(u: jax.Array, problem: _Problem, shared: bool = False) -> list[jax.
     return [jnp.concatenate([cols[j] for cols in per_view]) for j in range(K + 1)]
 
 
-def _weights(problem: _Problem) -> jax.Array:
-    """Each residual's weight (the square of its root), ``(N, C)``."""
+def _roots(problem: _Problem) -> jax.Array:
+    """The square roots of the residuals' weights, ``(N, C)``, the views' one after the
+    other."""
     return jnp.concatenate(
-        [jnp.broadcast_to(jnp.asarray(v.sqrt_w) ** 2, v.target.shape) for v in problem.views]
+        [jnp.broadcast_to(jnp.asarray(v.sqrt_w), v.target.shape) for v in problem.views]
     )
 
 
@@ -178,8 +187,9 @@ def _pairs(n: int) -> list[tuple[int, int]]:
     return [(i, j) for i in range(n) for j in range(i, n)]
 
 
-def _per_channel(x: jax.Array, C: int) -> jax.Array:
-    return x if x.ndim == 2 else x[:, None] * jnp.ones((1, C), x.dtype)
+def _per_channel(x: jax.Array) -> jax.Array:
+    """A column shared by the channels, ``(N,)``, as ``(N, 1)`` to broadcast over them."""
+    return x if x.ndim == 2 else x[:, None]
 
 
 def constants(problem: _Problem, u0: jax.Array, shared: bool) -> Constants:
@@ -187,9 +197,9 @@ def constants(problem: _Problem, u0: jax.Array, shared: bool) -> Constants:
     C = problem.views[0].target.shape[-1]
     vary = varying_columns(problem)
     cols = _columns(u0, problem, shared)
-    w = _weights(problem)
+    w = _roots(problem) ** 2
     fixed = [cols[j] for j in range(K + 1) if j not in vary]
-    full = [_per_channel(x, C) for x in fixed]
+    full = [_per_channel(x) for x in fixed]
     sums = [_pixel_sum(w * full[i] * full[j]) for i, j in _pairs(len(fixed))]
     sums = jnp.stack(sums) if sums else jnp.zeros((0, C), u0.dtype)
     return Constants(w, fixed, sums, shared)
@@ -267,11 +277,11 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     # The sum of squares and the gradient from the residuals themselves: the sums above
     # cancel to rounding where the residuals are small, and a sum of squares that
     # rounding makes go up rejects good steps near the end.
-    rho = sum(_per_channel(cols[j], C) * c[j] for j in range(K + 1))  # (N, C)
+    rho = sum(_per_channel(cols[j]) * c[j] for j in range(K + 1))  # (N, C)
     drho = jnp.stack(
-        [sum(_per_channel(dV[i][a], C) * c[j] for i, j in enumerate(vary)) for a in range(m)]
+        [sum(_per_channel(dV[i][a]) * c[j] for i, j in enumerate(vary)) for a in range(m)]
     )
-    wr = (_per_channel(w, C) * rho).reshape(-1)
+    wr = (w * rho).reshape(-1)
     f = wr @ rho.reshape(-1)
     grad = 2 * (drho.reshape(m, -1) @ wr)
     # q[k] (m, C): the change of the colors' normal equations with u, the colors held;
@@ -292,7 +302,7 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     # The gradient is J^T W rho: B^T W rho is 0 where the colors solve their normal
     # equations exactly, but those come from the sums and are off by their rounding,
     # which would stall the solve short of the precision the residuals allow.
-    w_rho = _per_channel(w, C) * rho
+    w_rho = wr.reshape(rho.shape)
     if const.shared:
         b_rho = jnp.stack(cols[:K]) @ w_rho  # (K, C)
     else:
@@ -322,7 +332,7 @@ class _State(eqx.Module):
     aux: Any
 
 
-class ReducedGaussNewton(optx.AbstractMinimiser):
+class ReducedGaussNewton(Damped, optx.AbstractMinimiser):
     """Damped Gauss-Newton for a function that returns its own gradient and Gauss-Newton
     matrix (``fn`` gives ``(f, (g, H, ...))``), with lower bounds
     (``options={"lower": ...}``), Marquardt's damping ``(H + lambda diag H) s = -g``,
@@ -335,9 +345,6 @@ class ReducedGaussNewton(optx.AbstractMinimiser):
     atol: float
     norm: Callable = optx.max_norm
     initial_damping: float = 1e-3
-
-    def _small(self, y, s):
-        return self.norm(s / (self.atol + self.rtol * jnp.abs(y))) < 1
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         del args, tags, f_struct
@@ -396,14 +403,6 @@ class ReducedGaussNewton(optx.AbstractMinimiser):
         )
         return y_n, new, aux
 
-    def terminate(self, fn, y, args, options, state, tags):
-        del fn, y, args, options, tags
-        return state.terminate, state.result
-
-    def postprocess(self, fn, y, aux, args, options, state, tags, result):
-        del fn, args, options, state, tags, result
-        return y, aux, {}
-
 
 def _clamps_the_sum(problem: _Problem) -> bool:
     """Whether every view's image is its terms' sum clamped to [0, 1] pixel by pixel
@@ -440,9 +439,7 @@ def lean_solve(
     un = sol.value
     _, _, theta_l, rho = sol.aux
     theta = _assemble(problem, un, theta_l)
-    sqrt_w = jnp.concatenate(
-        [jnp.broadcast_to(jnp.asarray(v.sqrt_w), v.target.shape) for v in problem.views]
-    )
+    sqrt_w = _roots(problem)
     linear_res = (sqrt_w * rho).reshape(-1)  # as ``_separable`` gives them
     if _clamps_the_sum(problem):
         # The image is the clamped sum of the terms, pixel by pixel: its residuals
@@ -451,9 +448,6 @@ def lean_solve(
         clamped = (sqrt_w * (jnp.clip(target + rho, 0.0, 1.0) - target)).reshape(-1)
     else:
         clamped = _residuals(theta, problem)
-    rss = _sum_of_squares(clamped)
-    gap = jnp.max(jnp.abs(clamped - linear_res))
-    tol = 100 * jnp.finfo(theta.dtype).eps * (1 + jnp.max(jnp.abs(clamped)))
-    valid = (jnp.min(theta_l) >= 0) & (gap <= tol) & jnp.all(jnp.isfinite(theta))
+    valid, rss = closed_form_holds(theta, theta_l, clamped, linear_res)
     steps = jnp.maximum(sol.stats["num_steps"] - 1, 0)
     return theta, sol.result, steps, valid, rss

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._params import Param, inject, split
-from ._problem import _model, _natural, _Problem, _uncovered
+from ._problem import _model, _natural, _Problem, _sum_of_squares, _uncovered
 
 
 def _owner_of_part(part: str, light: int | None, linear: Sequence[Param]) -> int | None:
@@ -201,3 +201,16 @@ def _assemble(problem: _Problem, u_nonlinear: jax.Array, theta_l: jax.Array) -> 
             out.append(theta_n[ni])
             ni += 1
     return jnp.concatenate(out)
+
+
+def closed_form_holds(
+    theta: jax.Array, theta_l: jax.Array, clamped: jax.Array, linear: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Whether the closed form holds at a separable solve's result (``theta`` all
+    parameters, ``theta_l`` the colors): colors >= 0 and the clamp inactive on the
+    pixels used (the ``clamped`` residuals those of the ``linear``, unclamped image, to
+    rounding); and the clamped residuals' sum of squares."""
+    gap = jnp.max(jnp.abs(clamped - linear))
+    tol = 100 * jnp.finfo(theta.dtype).eps * (1 + jnp.max(jnp.abs(clamped)))
+    valid = (jnp.min(theta_l) >= 0) & (gap <= tol) & jnp.all(jnp.isfinite(theta))
+    return valid, _sum_of_squares(clamped)

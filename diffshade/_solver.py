@@ -85,7 +85,25 @@ def _linearize(fn: Callable, y: jax.Array, unravel: Callable, args: Any, flag: A
     return r, H, g, aux, finite
 
 
-class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
+class Damped(eqx.Module):
+    """What the damped solvers (:class:`BoundedLevenbergMarquardt`, and
+    ``_lean.ReducedGaussNewton``) share beyond their steps: the size test of a step
+    against ``atol + rtol * |y|``, and a state that says when to stop and why. Listed
+    before the optimistix base class, so that these methods are the ones used."""
+
+    def _small(self, y, s):
+        return self.norm(s / (self.atol + self.rtol * jnp.abs(y))) < 1
+
+    def terminate(self, fn, y, args, options, state, tags):
+        del fn, y, args, options, tags
+        return state.terminate, state.result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        del fn, args, options, state, tags, result
+        return y, aux, {}
+
+
+class BoundedLevenbergMarquardt(Damped, optx.AbstractLeastSquaresSolver):
     """Levenberg-Marquardt with lower bounds and Marquardt scaling (see the module
     docstring). ``rtol`` and ``atol`` as for optimistix's solvers; bounds through
     ``options={"lower": ...}``."""
@@ -97,9 +115,6 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
 
     def _propose(self, y, H, g, lam, lower):
         return damped_step(y, H, g, lam, lower)
-
-    def _small(self, y, s):
-        return self.norm(s / (self.atol + self.rtol * jnp.abs(y))) < 1
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         # No linearization here: the first step evaluates the start (a zero step that is
@@ -178,14 +193,6 @@ class BoundedLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             aux=aux,
         )
         return unravel(y_n), new, aux
-
-    def terminate(self, fn, y, args, options, state, tags):
-        del fn, y, args, options, tags
-        return state.terminate, state.result
-
-    def postprocess(self, fn, y, aux, args, options, state, tags, result):
-        del fn, args, options, state, tags, result
-        return y, aux, {}
 
 
 def damped_step(y, H, g, lam, lower):
