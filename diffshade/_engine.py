@@ -29,7 +29,7 @@ import optimistix as optx
 
 from ._export import exportable
 from ._lean import applies as lean_applies
-from ._lean import lean_solve, shares_channels
+from ._lean import lean_solve, shares_channels, tangents_at
 from ._params import BOUNDARY_OFFSET, Param, lower_bound, split
 from ._problem import (
     _lower,
@@ -40,6 +40,7 @@ from ._problem import (
     _sum_of_squares,
     _unconstrained,
 )
+from ._report import Summary, _summarize, summarize
 from ._separable import _assemble, _separable, closed_form_holds
 from ._solver import BoundedLevenbergMarquardt
 from ._status import RESULTS, names
@@ -339,10 +340,17 @@ def _solve_separable(problem: _Problem, u0: jax.Array, solver: Any, max_steps: i
 def _solve_lean(problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, shared: bool):
     """:func:`_lean.lean_solve` with the default solver's tolerances, its result as an
     integer code."""
-    theta, result, steps, valid, rss = lean_solve(
+    theta, result, steps, valid, rss, at = lean_solve(
         problem, u0, solver.rtol, solver.atol, max_steps, shared
     )
-    return theta, status_code(result), steps, valid, rss
+    return theta, status_code(result), steps, valid, rss, at
+
+
+@exportable
+def _summarize_lean(theta: jax.Array, problem: _Problem, at: tuple) -> Summary:
+    """The summary at a lean solve's result from its Jacobian's columns there (``at``:
+    :func:`_lean.tangents_at`'s arguments), without evaluating the lighting again."""
+    return summarize(theta, problem, given=tangents_at(problem, *at))
 
 
 @exportable
@@ -438,6 +446,8 @@ class _Single:
             problem, self.dtype
         )
         self.shared = self.lean and shares_channels(problem)
+        # What gives the Jacobian at the lean solves' valid results (``_lean.tangents_at``).
+        self._jacobian_at: dict[bytes, tuple] = {}
 
     def floor_rss(self, rows: np.ndarray) -> np.ndarray:
         return np.full(len(rows), self._floor_rss)
@@ -448,13 +458,14 @@ class _Single:
         return np.asarray(u[0], self.dtype)
 
     def separable(self, rows: np.ndarray, u: np.ndarray) -> tuple:
-        spent = 0
+        spent, at = 0, None
         if self.lean:
-            theta, code, steps, valid, rss = _solve_lean(
+            theta, code, steps, valid, rss, at = _solve_lean(
                 self.problem, self._u(u), self.solver, self.max_steps, self.shared
             )
             spent = int(steps)
         if not self.lean or int(code) not in (SUCCESSFUL, MAX_STEPS):
+            at = None
             # Where the lean solve fails (not where it used the steps allowed, which the
             # general solve would too): the solver's own solve.
             theta, code, steps, valid, rss = _solve_separable(
@@ -463,7 +474,17 @@ class _Single:
             steps = np.asarray(steps) + spent  # on the host: no program for a sum
         out = _rows(theta, code, steps, valid)
         self._rss_at[out[0][0].tobytes()] = float(rss)
+        if at is not None and out[3][0]:
+            self._jacobian_at[out[0][0].tobytes()] = at
         return out
+
+    def summary(self, theta: np.ndarray) -> Summary:
+        """The report's reductions at the final ``theta`` (natural), from a lean solve's
+        Jacobian where one ended there."""
+        at = self._jacobian_at.get(theta.tobytes())
+        if at is None:
+            return _summarize(theta, self.problem)
+        return _summarize_lean(theta, self.problem, at)
 
     def plain(self, rows: np.ndarray, u: np.ndarray) -> tuple:
         theta, code, steps = _solve_plain(self.problem, self._u(u), self.solver, self.max_steps)
@@ -488,8 +509,11 @@ def _rows(*arrays: Any) -> tuple:
 def _solve(
     problem: _Problem, u0: jax.Array, solver: Any, max_steps: int, separable: bool, floor: float
 ):
-    """The engine's phases (``_engine.drive``) for one item."""
+    """The engine's phases (``_engine.drive``) for one item: the values, status code,
+    steps and whether the plain solve finished, and the runner (its :meth:`_Single.summary`
+    at the values)."""
     runner = _Single(problem, solver, max_steps, floor)
     out = drive(runner, np.asarray(u0, np.float64)[None], separable)
     theta = np.asarray(out["theta"][0], problem.views[0].target.dtype)
-    return theta, int(out["code"][0]), int(out["steps"][0]), bool(out["fell_back"][0])
+    code, steps, fell_back = int(out["code"][0]), int(out["steps"][0]), bool(out["fell_back"][0])
+    return theta, code, steps, fell_back, runner

@@ -61,7 +61,6 @@ from ._render import fragments as compute_fragments
 from ._report import (
     FitResult,
     _rtol,
-    _summarize,
     _target_eps,
     finite_max,
     report,
@@ -547,7 +546,7 @@ def fit(
     )
     with _precision(dtype), _CompileClock() as clock:
         t0 = time.perf_counter()
-        theta, result, steps, fell_back = _solve(
+        theta, result, steps, fell_back, runner = _solve(
             problem, u0, solver, max_steps, use_separable, floor
         )
         seconds = time.perf_counter() - t0
@@ -556,7 +555,7 @@ def fit(
     # ``compile_seconds`` adds up those events. ``fit_batch`` reports the same way.
     compile_seconds = clock.seconds
     with _precision(dtype):
-        summary = jax.tree.map(lambda a: np.asarray(a)[None], _summarize(theta, problem))
+        summary = jax.tree.map(lambda a: np.asarray(a)[None], runner.summary(theta))
     return report(
         summary,
         np.asarray(theta)[None],

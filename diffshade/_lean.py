@@ -44,7 +44,7 @@ import optimistix as optx
 
 from ._geometry import Fragments
 from ._params import Param, split
-from ._problem import _lower, _natural, _Problem, _residuals
+from ._problem import Tangents, _lower, _natural, _Problem, _residuals
 from ._separable import (
     NNLS_MAX_COLORS,
     _assemble,
@@ -314,8 +314,11 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     cross = jnp.einsum("kac,bkc->ab", sol, g1[:, :K])
     H = jnp.einsum("asc,bsc->ab", e1, g1) - cross - cross.T
     H = 2 * (H + jnp.einsum("kac,klc,lbc->ab", sol, Gk, sol))
-    # The unclamped image less the target, for the closed form's check.
-    return f, (grad, 0.5 * (H + H.T), jnp.concatenate(theta), rho)
+    # The unclamped image less the target, for the closed form's check; the varying
+    # bases and the tangents of the residuals, for the Jacobian at the result
+    # (:func:`tangents_at`).
+    varying = tuple(cols[j] for j in vary if j < K)
+    return f, (grad, 0.5 * (H + H.T), jnp.concatenate(theta), rho, varying, drho)
 
 
 class _State(eqx.Module):
@@ -421,23 +424,26 @@ def lean_solve(
 ):
     """The separable solve by :class:`ReducedGaussNewton` (see :func:`applies`): natural values,
     the optimistix result, the steps, whether the closed form holds there and the
-    (clamped) residuals' sum of squares, as ``_engine.separable_solve`` gives them."""
+    (clamped) residuals' sum of squares, as ``_engine.separable_solve`` gives them; and
+    what gives the Jacobian there (:func:`tangents_at`): the clamped residuals, the
+    colors' bases and the tangents of the residuals in the nonlinear parameters."""
     nonlinear = [k for k in range(len(problem.params)) if k not in problem.linear]
     parts = split(problem.params, u0)
     un0 = jnp.concatenate([parts[k] for k in nonlinear])
     lower = _lower([problem.params[k] for k in nonlinear], problem.log, u0.dtype)
+    const = constants(problem, un0, shared)
     sol = optx.minimise(
         reduced,
         ReducedGaussNewton(rtol=rtol, atol=atol),
         un0,
-        (problem, constants(problem, un0, shared)),
+        (problem, const),
         {"lower": lower},
         has_aux=True,
         max_steps=max_steps + 1,  # the first step evaluates the start
         throw=False,
     )
     un = sol.value
-    _, _, theta_l, rho = sol.aux
+    _, _, theta_l, rho, varying, drho = sol.aux
     theta = _assemble(problem, un, theta_l)
     sqrt_w = _roots(problem)
     linear_res = (sqrt_w * rho).reshape(-1)  # as ``_separable`` gives them
@@ -450,4 +456,34 @@ def lean_solve(
         clamped = _residuals(theta, problem)
     valid, rss = closed_form_holds(theta, theta_l, clamped, linear_res)
     steps = jnp.maximum(sol.stats["num_steps"] - 1, 0)
-    return theta, sol.result, steps, valid, rss
+    vary = varying_columns(problem)
+    fixed = [j for j in range(len(problem.linear) + 1) if j not in vary]
+    bases = [
+        varying[vary.index(j)] if j in vary else const.fixed[fixed.index(j)]
+        for j in range(len(problem.linear))
+    ]
+    return theta, sol.result, steps, valid, rss, (clamped, bases, drho)
+
+
+def tangents_at(problem: _Problem, clamped: jax.Array, bases: Sequence[jax.Array], drho: jax.Array):
+    """The residuals and their tangents at a lean solve's result, as
+    ``_problem.tangents`` gives them there, from what the solve computed: a color's
+    column is its basis image (weighted), a nonlinear number's the tangent of the
+    residuals with the colors held (``J_a = drho_a``, the colors being parameters of
+    their own here). Valid where the closed form holds (the clamp inactive on the pixels
+    used), as at a result that ``ds.fit`` keeps from its separable phase."""
+    C = problem.views[0].target.shape[-1]
+    sqrt_w = _roots(problem)
+    directions, columns = [], []
+    colors = iter(bases)
+    numbers = iter(drho)
+    for k, p in enumerate(problem.params):
+        if k in problem.linear:  # one basis for the C channels of the color (size C)
+            directions.append(sqrt_w * _per_channel(next(colors)))
+            columns += [(len(directions) - 1, c) for c in range(C)]
+        else:
+            for _ in range(p.size):
+                directions.append(sqrt_w * next(numbers))
+                columns.append((len(directions) - 1, -1))
+    T = jnp.stack([d.reshape(-1) for d in directions], axis=1)
+    return Tangents(clamped, T, tuple(columns), C)

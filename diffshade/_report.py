@@ -24,7 +24,7 @@ import numpy as np
 
 from ._export import exportable, register
 from ._params import Param, inject_values, lower_bound, split
-from ._problem import View, _Problem, tangents, triangular_factor
+from ._problem import Tangents, View, _Problem, tangents, triangular_factor
 from ._scene import Scene
 from ._status import status_name
 from ._verdict import moran_from_sums, moran_sums, verdict
@@ -172,15 +172,19 @@ class Summary(NamedTuple):
     moran: jax.Array
 
 
-def summarize(theta: jax.Array, problem: _Problem, materialize: bool = True) -> Summary:
+def summarize(
+    theta: jax.Array, problem: _Problem, materialize: bool = True, given: Tangents | None = None
+) -> Summary:
     """The :class:`Summary` of ``problem`` at ``theta`` (traceable). ``materialize``:
-    see below (off under ``vmap``, which turns the conditional into a select)."""
+    see below (off under ``vmap``, which turns the conditional into a select).
+    ``given``: the residuals and tangents there, where a solve already has them
+    (``_lean.tangents_at``); otherwise computed here."""
     # The residuals and their tangents (``_problem.tangents``: the Jacobian's columns
     # without forming it), computed once and read by the checks, the QR and Moran's
     # gathers (``materialized``; the weights are never negative, checked when the view
     # is made, so the flag is true): at 128x128 the summary in 1.2-1.4 ms instead of
     # 2.4-3.0 with the Jacobian formed and fused into each of its consumers.
-    t = tangents(theta, problem)
+    t = tangents(theta, problem) if given is None else given
     r, T = t.r, t.T
     flag = jnp.all(problem.views[0].sqrt_w >= 0) if materialize else None
     if flag is not None:

@@ -91,7 +91,7 @@ def test_a_later_process_runs_the_exported_programs_without_tracing(folder, trac
     _export.enable(folder)
     first = fit()
     names = sorted(p.name.split("-")[0] for p in folder.iterdir())
-    assert names == ["solve_lean", "summarize"]
+    assert names == ["solve_lean", "summarize_lean"]
     # Another process: nothing of this one's exports in memory. (The programs read back
     # are new functions to jit: their compiled code comes from JAX's persistent cache,
     # not from this process's jit caches, which need no clearing.)
@@ -116,7 +116,7 @@ def test_a_problem_of_another_structure_gets_its_own_program(folder):
     names = [p.name.split("-")[0] for p in folder.iterdir()]
     assert names.count("solve_lean") == 3
     assert names.count("solve_separable") == 0  # the lean solve took each
-    assert names.count("summarize") == 2  # the problem's structure: Blinn's or Phong's
+    assert names.count("summarize_lean") == 2  # the problem's structure: Blinn's or Phong's
     for got in (blinn, phong):
         assert got.status == "successful"
         np.testing.assert_allclose(got.values, [0.5, 0.4, 0.3, 0.9, 0.8, 0.7, 25], rtol=1e-7)
@@ -210,7 +210,7 @@ def test_enable_cache_keeps_compiled_code_and_exports_in_one_folder(
     assert _export.folder() == tmp_path / "c" / "exported"
     r = fit()
     kept = sorted(p.name.split("-")[0] for p in (tmp_path / "c" / "exported").iterdir())
-    assert kept == ["solve_lean", "summarize"] and r.status == "successful"
+    assert kept == ["solve_lean", "summarize_lean"] and r.status == "successful"
     # Without a folder: the commands' ($DIFFSHADE_CACHE, else under $XDG_CACHE_HOME).
     monkeypatch.setenv("DIFFSHADE_CACHE", str(tmp_path / "d"))
     assert ds.enable_cache() == tmp_path / "d" and _export.folder() == tmp_path / "d" / "exported"

@@ -473,7 +473,7 @@ def test_fit_command(tmp_path, target, capsys):
     # ... and the solve and report programs the first exported (``_export``), read back
     # instead of traced: the same programs, the same numbers.
     kept = sorted(p.name.split("-")[0] for p in (tmp_path / "cache" / "exported").iterdir())
-    assert kept == ["solve_lean", "summarize"]
+    assert kept == ["solve_lean", "summarize_lean"]
     assert (again["params"], again["stderr"]) == (out["params"], out["stderr"])
     # The table and an error, in-process (the command's own entry point: no third and
     # fourth process to start and compile in).

@@ -14,7 +14,7 @@ import optimistix as optx
 import pytest
 
 import diffshade as ds
-from diffshade import _engine, _lean, _separable
+from diffshade import _engine, _lean, _problem, _report, _separable
 
 SPEC = "material.diffuse,material.specular,material.shininess"
 
@@ -128,7 +128,7 @@ def test_the_reduced_sum_gradient_and_gauss_newton_matrix_are_the_separable_solv
         return _lean.reduced(u, (problem, _lean.constants(problem, un, shared)))
 
     for u in [un, un * 0.8 + 0.05]:
-        f, (g, H, theta, rho) = lean(u)
+        f, (g, H, theta, rho, *_) = lean(u)
         sqrt_w = np.concatenate([np.broadcast_to(v.sqrt_w, v.target.shape) for v in problem.views])
         np.testing.assert_allclose(
             (sqrt_w * rho).reshape(-1), _separable._separable(u, problem)[0], rtol=1e-9, atol=1e-12
@@ -203,11 +203,70 @@ def test_at_the_truth_the_lean_step_is_nothing(case, monkeypatch):
     (problem, u0, _, _, shared), _ = captured(views, free, monkeypatch)
     truth = jnp.asarray(TRUTHS[case[0]])
     u = _nonlinear_start(problem, truth)
-    _, (g, H, _, _) = jax.jit(
+    _, (g, H, *_) = jax.jit(
         lambda x: _lean.reduced(x, (problem, _lean.constants(problem, x, shared)))
     )(u)
     step = jnp.linalg.solve(H, g)
     assert float(jnp.max(jnp.abs(step) / jnp.abs(u))) <= 1e-13
+
+
+MONO = (
+    "mono",
+    [
+        (
+            ds.lecture_scene(
+                channels="mono",
+                geometry=ds.Sphere(),
+                viewport=ds.Viewport(40, 40),
+                material=ds.Material(diffuse=0.5, specular=0.5, shininess=40.0),
+            ),
+            np.asarray(
+                ds.render(
+                    ds.lecture_scene(
+                        channels="mono",
+                        geometry=ds.Sphere(),
+                        viewport=ds.Viewport(40, 40),
+                        material=ds.Material(diffuse=0.6, specular=0.7, shininess=25.0),
+                    )
+                )
+            ),
+        )
+    ],
+    SPEC,
+)
+
+
+@pytest.mark.parametrize("case", [*CASES, MONO], ids=[*IDS, "mono"])
+def test_the_summary_from_the_lean_solves_columns_is_the_models_own(case, monkeypatch):
+    """At the lean solve's result the report's reductions come from the columns the solve
+    holds (``_lean.tangents_at``), not from the lighting model's tangents evaluated
+    again: they must be those tangents (forward mode through the whole model,
+    ``_problem.tangents``), and the summary the same. The targets get noise but where
+    they are saturated (left out, as the clamp acts there), so that the residuals are
+    not rounding and the sums they make can be compared."""
+    _, views, free = case
+    rng = np.random.default_rng(3)
+    views = [(s, np.where(t < 1, t + rng.normal(0.0, 2e-3, t.shape), t)) for s, t in views]
+    seen = []
+    real = _engine._summarize_lean
+    monkeypatch.setattr(_engine, "_summarize_lean", lambda *a: seen.append(a) or real(*a))
+    r = ds.fit(views, free)
+    assert len(seen) == 1 and r.status == "successful" and r.method == "separable"
+    theta, problem, at = seen[0]
+    mine = _lean.tangents_at(problem, *at)
+    model = _problem.tangents(jnp.asarray(theta), problem)
+    assert mine.columns == model.columns or problem.views[0].target.shape[-1] == 1
+    # The residuals: image less target, both of order 1, summed in another order (a
+    # few units in the last place of 1).
+    np.testing.assert_allclose(mine.r, model.r, rtol=1e-12, atol=1e-14)
+    scale = float(jnp.max(jnp.abs(model.T)))
+    np.testing.assert_allclose(mine.T, model.T, rtol=1e-10, atol=1e-12 * scale)
+    lean, general = real(theta, problem, at), _report._summarize(theta, problem)
+    for name in ("n", "rss", "finite", "moran"):
+        np.testing.assert_allclose(getattr(lean, name), getattr(general, name), rtol=1e-10)
+    np.testing.assert_allclose(
+        lean.R.T @ lean.R, general.R.T @ general.R, rtol=1e-9, atol=1e-12 * scale**2
+    )
 
 
 def test_where_the_clamp_acts_at_the_solution_the_plain_solve_finishes(monkeypatch):
@@ -241,6 +300,8 @@ def test_the_bases_share_their_channels_only_under_gray_lights(monkeypatch):
     one = _lean.reduced(un, (problem, _lean.constants(problem, un, True)))
     per_channel = _lean.reduced(un, (problem, _lean.constants(problem, un, False)))
     for x, y in zip(jax.tree.leaves(one), jax.tree.leaves(per_channel), strict=True):
+        x = np.asarray(x)  # a shared basis (N,) against the same one per channel (N, C)
+        x = np.broadcast_to(x[:, None], np.shape(y)) if x.ndim < np.ndim(y) else x
         np.testing.assert_allclose(x, y, rtol=1e-10)
     _, views, free = CASES[1]  # a colored light
     (problem, *_), _ = captured(views, free, monkeypatch)
@@ -260,8 +321,8 @@ def test_a_lean_solve_that_fails_hands_over_to_the_general_one(monkeypatch):
     lean = _engine.lean_solve
 
     def failing(*args):
-        theta, _, steps, valid, rss = lean(*args)
-        return theta * jnp.nan, optx.RESULTS.nonfinite, steps, valid & False, rss
+        theta, _, steps, valid, rss, at = lean(*args)
+        return theta * jnp.nan, optx.RESULTS.nonfinite, steps, valid & False, rss, at
 
     monkeypatch.setattr(_engine, "lean_solve", failing)
     r = ds.fit(views, SPEC, max_steps=41)  # a new program, traced with the failure
