@@ -236,7 +236,31 @@ MONO = (
 )
 
 
-@pytest.mark.parametrize("case", [*CASES, MONO], ids=[*IDS, "mono"])
+def dim(**kw):
+    """A view whose highlight stays below the clamp, for scenes whose image is not the
+    clamped sum pixel by pixel (the lean solve's residuals from the model there)."""
+
+    def scene(shininess):
+        m = ds.Material(diffuse=(0.4, 0.3, 0.2), specular=(0.4, 0.35, 0.3), shininess=shininess)
+        return ds.Scene(
+            viewport=ds.Viewport(40, 40),
+            material=m,
+            lights=[ds.Light(position=(1.0, 1.0, 1.0, 0.0))],
+            **kw,
+        )
+
+    return [(scene(40.0), np.asarray(ds.render(scene(25.0))))]
+
+
+OTHERS = [
+    ("mesh, smooth", dim(geometry=ds.GlutSphere(1.0, 20, 16)), SPEC),
+    ("footprints", dim(geometry=ds.Sphere(), samples_per_pixel=4), SPEC),
+]
+
+
+@pytest.mark.parametrize(
+    "case", [*CASES, MONO, *OTHERS], ids=[*IDS, "mono", *(c[0] for c in OTHERS)]
+)
 def test_the_summary_from_the_lean_solves_columns_is_the_models_own(case, monkeypatch):
     """At the lean solve's result the report's reductions come from the columns the solve
     holds (``_lean.tangents_at``), not from the lighting model's tangents evaluated
@@ -250,7 +274,7 @@ def test_the_summary_from_the_lean_solves_columns_is_the_models_own(case, monkey
     seen = []
     real = _engine._summarize_lean
     monkeypatch.setattr(_engine, "_summarize_lean", lambda *a: seen.append(a) or real(*a))
-    r = ds.fit(views, free)
+    r = ds.fit(views, free, separable=True)  # a mesh too (by default, per vertex)
     assert len(seen) == 1 and r.status == "successful" and r.method == "separable"
     theta, problem, at = seen[0]
     mine = _lean.tangents_at(problem, *at)
