@@ -56,6 +56,7 @@ from ._separable import (
 )
 from ._solver import Damped, damped_step, gain, stops
 from ._solver import _lower as _lower_option
+from ._xla import materialized
 
 # A lean solve for at most this many nonlinear parameters (each adds a tangent image
 # per varying column to every step's product; more go to the general solve).
@@ -172,6 +173,7 @@ class Constants(eqx.Module):
     w: jax.Array
     fixed: list[jax.Array]  # the columns that do not vary, in order
     sums: jax.Array  # (pairs of them, C)
+    kept: jax.Array  # true (the weights are >= 0): ``_xla.materialized``'s flag
     shared: bool = eqx.field(static=True)
 
 
@@ -202,7 +204,7 @@ def constants(problem: _Problem, u0: jax.Array, shared: bool) -> Constants:
     full = [_per_channel(x) for x in fixed]
     sums = [_pixel_sum(w * full[i] * full[j]) for i, j in _pairs(len(fixed))]
     sums = jnp.stack(sums) if sums else jnp.zeros((0, C), u0.dtype)
-    return Constants(w, fixed, sums, shared)
+    return Constants(w, fixed, sums, jnp.all(w >= 0), shared)
 
 
 def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, tuple]:
@@ -224,6 +226,8 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
         return [cols[j] for j in vary]
 
     V, dV = jax.vmap(lambda e: jax.jvp(moving, (u,), (e,)), out_axes=(None, 0))(eye)
+    # Into memory once: XLA would light the scene again in each product that reads them.
+    V, dV = materialized((V, dV), const.kept)
     # V[i] (N[, C]) and dV[i] (m, N[, C]) for the i-th varying column.
     cols = [V[vary.index(j)] if j in vary else const.fixed[fixed_at.index(j)] for j in range(K + 1)]
     # Symbols: x_j (the columns), then d_aj (their derivatives in u_a).
@@ -246,14 +250,25 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     else:
         R = jnp.stack(rows) * w  # (r, N, C)
         blocks = [(jnp.einsum("rnc,qnc->rqc", R, jnp.stack(col_list)), np.array(col_at))]
-    gamma = jnp.zeros((S, S, C), u.dtype)
+    # Gamma (S, S, C) from the products and the constant sums by one gather of static
+    # indices (each entry from where it was computed: the varying columns' and the
+    # tangents' rows against every column, the fixed columns' pairs): one kernel, where
+    # writing each block in place took one per write.
     ra = np.array(row_at)
+    where = np.full((S, S), -1)
+    flat, at = [], 0
     for block, ca in blocks:
-        gamma = gamma.at[ra[:, None], ca[None, :]].set(block)
-        gamma = gamma.at[ca[None, :], ra[:, None]].set(block)
-    for (i, j), s_ij in zip(_pairs(len(fixed_at)), const.sums, strict=True):
-        gamma = gamma.at[fixed_at[i], fixed_at[j]].set(s_ij)
-        gamma = gamma.at[fixed_at[j], fixed_at[i]].set(s_ij)
+        n = block.shape[0] * block.shape[1]
+        here = at + np.arange(n).reshape(block.shape[:2])
+        where[ra[:, None], ca[None, :]] = here
+        where[ca[None, :], ra[:, None]] = here
+        flat.append(block.reshape(n, C))
+        at += n
+    for i, j in _pairs(len(fixed_at)):  # in the order of const.sums
+        where[fixed_at[i], fixed_at[j]] = where[fixed_at[j], fixed_at[i]] = at
+        at += 1
+    assert np.all(where >= 0), "a pair of Gamma that nothing computes"
+    gamma = jnp.concatenate([*flat, const.sums])[where]
     G = [[gamma[k, l] for l in range(K)] for k in range(K)]
     energy = gamma[K, K]
     # The same tiny ridge and tie as the separable solve's closed form (_separable).
@@ -263,14 +278,13 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     tie = 64 * jnp.finfo(top.dtype).eps * energy
     theta = nnls_solve(G, [gamma[k, K] for k in range(K)], tie)  # K arrays over C
     c = jnp.stack([*theta, -jnp.ones_like(theta[0])])  # (K + 1, C)
-    e0 = jnp.zeros((S, C), u.dtype).at[: K + 1].set(c)
+    # e0 = (c, 0) and e1_a (the varying columns' c in their tangents' places,
+    # d_at[a, vary], which are consecutive), written by concatenation.
+    zeros = lambda n: jnp.zeros((n, C), u.dtype)
+    e0 = jnp.concatenate([c, zeros(S - K - 1)])
+    c_vary = jnp.stack([c[j] for j in vary])
     e1 = jnp.stack(
-        [
-            jnp.zeros((S, C), u.dtype)
-            .at[np.array([d_at[a, j] for j in vary])]
-            .set(c[np.array(vary)])
-            for a in range(m)
-        ]
+        [jnp.concatenate([zeros(K + 1 + a * v), c_vary, zeros((m - a - 1) * v)]) for a in range(m)]
     )  # (m, S, C)
     g0 = jnp.einsum("stc,tc->sc", gamma, e0)  # Gamma e0
     g1 = jnp.einsum("stc,atc->asc", gamma, e1)  # Gamma e1_a
