@@ -367,20 +367,7 @@ class ReducedGaussNewton(Damped, optx.AbstractMinimiser):
         del args, tags, f_struct
         lower = _lower_option(options, y, y)
         y = jnp.maximum(y, lower)
-        p = y.shape[0]
-        return _State(
-            y=y,
-            f=jnp.zeros((), y.dtype),
-            g=jnp.zeros(p, y.dtype),
-            H=jnp.zeros((p, p), y.dtype),
-            lam=jnp.asarray(self.initial_damping, y.dtype),
-            nu=jnp.asarray(2.0, y.dtype),
-            step=jnp.zeros_like(y),
-            count=jnp.array(-1),
-            terminate=jnp.array(False),
-            result=optx.RESULTS.successful,
-            aux=jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), aux_struct),
-        )
+        return _State(f=jnp.zeros((), y.dtype), **self._fresh(y, aux_struct))
 
     def step(self, fn, y, args, options, state, tags):
         del y, tags

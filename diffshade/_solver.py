@@ -94,6 +94,24 @@ class Damped(eqx.Module):
     def _small(self, y, s):
         return self.norm(s / (self.atol + self.rtol * jnp.abs(y))) < 1
 
+    def _fresh(self, y, aux_struct) -> dict:
+        """The state's fields before the start's evaluation, but for the cost (the
+        residuals, or the function's value): the first step evaluates the start, a
+        zero step that is always taken."""
+        p = y.shape[0]
+        return dict(
+            y=y,
+            H=jnp.zeros((p, p), y.dtype),
+            g=jnp.zeros(p, y.dtype),
+            lam=jnp.asarray(self.initial_damping, y.dtype),
+            nu=jnp.asarray(2.0, y.dtype),
+            step=jnp.zeros_like(y),
+            count=jnp.array(-1),
+            terminate=jnp.array(False),
+            result=optx.RESULTS.successful,
+            aux=jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), aux_struct),
+        )
+
     def terminate(self, fn, y, args, options, state, tags):
         del fn, y, args, options, tags
         return state.terminate, state.result
@@ -113,9 +131,6 @@ class BoundedLevenbergMarquardt(Damped, optx.AbstractLeastSquaresSolver):
     norm: Callable = optx.max_norm
     initial_damping: float = 1e-3
 
-    def _propose(self, y, H, g, lam, lower):
-        return damped_step(y, H, g, lam, lower)
-
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         # No linearization here: the first step evaluates the start (a zero step that is
         # always taken), so the compiled solve holds one copy of the residuals and their
@@ -124,21 +139,8 @@ class BoundedLevenbergMarquardt(Damped, optx.AbstractLeastSquaresSolver):
         y_flat, unravel = ravel_pytree(y)
         lower = _lower(options, y, y_flat)
         y_flat = jnp.maximum(y_flat, lower)
-        p = y_flat.shape[0]
         n = sum(math.prod(x.shape) for x in jax.tree.leaves(f_struct))
-        return _State(
-            y=y_flat,
-            r=jnp.zeros(n, y_flat.dtype),
-            H=jnp.zeros((p, p), y_flat.dtype),
-            g=jnp.zeros(p, y_flat.dtype),
-            lam=jnp.asarray(self.initial_damping, y_flat.dtype),
-            nu=jnp.asarray(2.0, y_flat.dtype),
-            step=jnp.zeros_like(y_flat),
-            count=jnp.array(-1),
-            terminate=jnp.array(False),
-            result=optx.RESULTS.successful,
-            aux=jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), aux_struct),
-        )
+        return _State(r=jnp.zeros(n, y_flat.dtype), **self._fresh(y_flat, aux_struct))
 
     def step(self, fn, y, args, options, state, tags):
         del tags
@@ -166,7 +168,7 @@ class BoundedLevenbergMarquardt(Damped, optx.AbstractLeastSquaresSolver):
             keep(g_t, state.g),
         )
         aux = jax.tree.map(keep, aux_t, state.aux)
-        nxt = self._propose(y_n, H_n, g_n, lam, lower)
+        nxt = damped_step(y_n, H_n, g_n, lam, lower)
         f_scale = self.atol + self.rtol * jnp.abs(state.r)
         cauchy = self._small(y_t, s) & (self.norm(jnp.abs(r_t - state.r) / f_scale) < 1)
         terminate = stops(accept, first, finite, cauchy, self._small(y_n, nxt), lam)
