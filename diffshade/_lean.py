@@ -52,7 +52,8 @@ from ._separable import (
     _owner_of_part,
     _spd_solve,
     closed_form_holds,
-    nnls_solve,
+    colors_from_sums,
+    on_support,
 )
 from ._solver import Damped, damped_step, gain, stops
 from ._solver import _lower as _lower_option
@@ -185,6 +186,14 @@ def _pixel_sum(x: jax.Array) -> jax.Array:
     return jnp.einsum("n,...nc->...c", ones, x)
 
 
+def _ordered(vary: Sequence[int], varying: Sequence[Any], fixed: Sequence[Any], count: int):
+    """Columns ``0 .. count - 1`` from the varying ones (``varying[i]`` is column
+    ``vary[i]``; a prefix of them will do) and the fixed ones (the others, in order)."""
+    moving = dict(zip(vary, varying, strict=False))
+    still = iter(fixed)
+    return [moving[j] if j in moving else next(still) for j in range(count)]
+
+
 def _pairs(n: int) -> list[tuple[int, int]]:
     return [(i, j) for i in range(n) for j in range(i, n)]
 
@@ -229,7 +238,7 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     # Into memory once: XLA would light the scene again in each product that reads them.
     V, dV = materialized((V, dV), const.kept)
     # V[i] (N[, C]) and dV[i] (m, N[, C]) for the i-th varying column.
-    cols = [V[vary.index(j)] if j in vary else const.fixed[fixed_at.index(j)] for j in range(K + 1)]
+    cols = _ordered(vary, V, const.fixed, K + 1)
     # Symbols: x_j (the columns), then d_aj (their derivatives in u_a).
     x_at = list(range(K + 1))
     d_at = {(a, j): K + 1 + a * v + i for a in range(m) for i, j in enumerate(vary)}
@@ -270,13 +279,7 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     assert np.all(where >= 0), "a pair of Gamma that nothing computes"
     gamma = jnp.concatenate([*flat, const.sums])[where]
     G = [[gamma[k, l] for l in range(K)] for k in range(K)]
-    energy = gamma[K, K]
-    # The same tiny ridge and tie as the separable solve's closed form (_separable).
-    top = jnp.max(jnp.stack([G[k][k] for k in range(K)]), axis=0)
-    ridge = 1e-14 * top + jnp.finfo(top.dtype).tiny
-    G = [[G[i][j] + (ridge if i == j else 0.0) for j in range(K)] for i in range(K)]
-    tie = 64 * jnp.finfo(top.dtype).eps * energy
-    theta = nnls_solve(G, [gamma[k, K] for k in range(K)], tie)  # K arrays over C
+    theta, G = colors_from_sums(G, [gamma[k, K] for k in range(K)], gamma[K, K])
     c = jnp.stack([*theta, -jnp.ones_like(theta[0])])  # (K + 1, C)
     # e0 = (c, 0) and e1_a (the varying columns' c in their tangents' places,
     # d_at[a, vary], which are consecutive), written by concatenation.
@@ -307,10 +310,7 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
             qk = qk + jnp.stack([g0[d_at[a, k]] for a in range(m)])
         q.append(qk)
     on = [t > 0 for t in theta]
-    Gs = [
-        [jnp.where(on[i] & on[j], G[i][j], 1.0 if i == j else 0.0) for j in range(K)]
-        for i in range(K)
-    ]
+    Gs = on_support(G, on)
     rhs = [jnp.where(on[k], q[k], 0.0) for k in range(K)]  # (m, C) each
     sol = jnp.stack(_spd_solve(Gs, rhs))  # (K, m, C)
     # The gradient is J^T W rho: B^T W rho is 0 where the colors solve their normal
@@ -457,12 +457,7 @@ def lean_solve(
         clamped = _residuals(theta, problem)
     valid, rss = closed_form_holds(theta, theta_l, clamped, linear_res)
     steps = jnp.maximum(sol.stats["num_steps"] - 1, 0)
-    vary = varying_columns(problem)
-    fixed = [j for j in range(len(problem.linear) + 1) if j not in vary]
-    bases = [
-        varying[vary.index(j)] if j in vary else const.fixed[fixed.index(j)]
-        for j in range(len(problem.linear))
-    ]
+    bases = _ordered(varying_columns(problem), varying, const.fixed, len(problem.linear))
     return theta, sol.result, steps, valid, rss, (clamped, bases, drho)
 
 

@@ -91,6 +91,32 @@ def _spd_solve(G: list[list[jax.Array]], b: list[jax.Array]) -> list[jax.Array]:
 NNLS_MAX_COLORS = 6
 
 
+def on_support(G: list[list[jax.Array]], on: Sequence[Any]) -> list[list[jax.Array]]:
+    """``G`` with the rows and columns of unknowns off the support (``on[k]`` false)
+    replaced by the identity's, so that a solve leaves them at their right-hand side."""
+    K = len(G)
+    return [
+        [jnp.where(on[i] & on[j], G[i][j], 1.0 if i == j else 0.0) for j in range(K)]
+        for i in range(K)
+    ]
+
+
+def colors_from_sums(
+    G: list[list[jax.Array]], b: list[jax.Array], energy: jax.Array
+) -> tuple[list[jax.Array], list[list[jax.Array]]]:
+    """The closed-form colors from their normal equations ``G``, ``b`` (K x K and K arrays
+    over the channels; ``energy`` the weighted sum of squares of the target less the fixed
+    rest), by :func:`nnls_solve`: a tiny ridge keeps a color without any visible effect
+    at 0 instead of NaN, and supports that differ in cost by rounding only tie (the
+    smaller one wins). Returns the colors and ``G`` with its ridge."""
+    K = len(b)
+    top = jnp.max(jnp.stack([G[k][k] for k in range(K)]), axis=0)
+    ridge = 1e-14 * top + jnp.finfo(top.dtype).tiny
+    G = [[G[i][j] + (ridge if i == j else 0.0) for j in range(K)] for i in range(K)]
+    tie = 64 * jnp.finfo(top.dtype).eps * energy
+    return nnls_solve(G, b, tie), G
+
+
 def nnls_solve(G: list[list[jax.Array]], b: list[jax.Array], tie: Any = 0.0) -> list[jax.Array]:
     """Nonnegative least squares ``min x^T G x - 2 b^T x`` over ``x >= 0`` for K <=
     :data:`NNLS_MAX_COLORS` unknowns (each an array over channels), exactly, by
@@ -112,10 +138,7 @@ def _nnls(G: list[list[jax.Array]], b: list[jax.Array], tie: Any) -> list[jax.Ar
     K = len(b)
     masks = np.array([[m >> k & 1 for k in range(K)] for m in range(1, 2**K)], bool)  # (S, K)
     on = [jnp.asarray(masks[:, k]).reshape(-1, *([1] * jnp.ndim(b[k]))) for k in range(K)]
-    Gs = [
-        [jnp.where(on[i] & on[j], G[i][j], 1.0 if i == j else 0.0) for j in range(K)]
-        for i in range(K)
-    ]
+    Gs = on_support(G, on)
     xs = _spd_solve(Gs, [jnp.where(on[k], b[k], 0.0) for k in range(K)])  # each (S, ...)
     xs = [jnp.where(on[k], x, 0.0) for k, x in enumerate(xs)]
     feasible = functools.reduce(jnp.logical_and, [x >= 0 for x in xs])
@@ -137,10 +160,7 @@ def _nnls_jvp(primals: tuple, tangents: tuple) -> tuple:
     x = _nnls(G, b, tie)
     K = len(b)
     on = [x[k] > 0 for k in range(K)]
-    Gs = [
-        [jnp.where(on[i] & on[j], G[i][j], 1.0 if i == j else 0.0) for j in range(K)]
-        for i in range(K)
-    ]
+    Gs = on_support(G, on)
     rhs = [
         jnp.where(on[i], db[i] - sum((dG[i][j] * x[j] for j in range(K)), 0.0), 0.0)
         for i in range(K)
@@ -169,16 +189,9 @@ def _separable(u_nonlinear: jax.Array, problem: _Problem) -> tuple[jax.Array, ja
         # solve in 3.3-3.6 ms instead of 3.7-3.8 (alternating runs, 2-core Xeon).
         sums = sums + jnp.stack([jnp.sum(q, axis=0) for q in [*prods, w * y * y]])  # (M, C)
     gram = {pair: sums[m] for m, pair in enumerate(pairs)}
-    # A tiny ridge keeps a color without any visible effect at 0 instead of NaN.
-    top = jnp.max(jnp.stack([gram[k, k] for k in range(K)]), axis=0)
-    ridge = 1e-14 * top + jnp.finfo(top.dtype).tiny
-    G = [
-        [gram[min(k, j), max(k, j)] + (ridge if k == j else 0.0) for j in range(K)]
-        for k in range(K)
-    ]
-    # Supports that differ in cost by rounding only tie (the smaller one wins).
-    tie = 64 * jnp.finfo(top.dtype).eps * sums[-1]
-    theta = nnls_solve(G, [sums[len(pairs) + k] for k in range(K)], tie)  # K arrays over C
+    G = [[gram[min(k, j), max(k, j)] for j in range(K)] for k in range(K)]
+    b = [sums[len(pairs) + k] for k in range(K)]
+    theta, _ = colors_from_sums(G, b, sums[-1])  # K arrays over C
     res = []
     for (B, b), v in zip(bases, problem.views, strict=True):
         pred = b + sum(B[k] * theta[k] for k in range(K))
