@@ -19,6 +19,7 @@ decide, on the host, which rows go on to the next phase.
 from __future__ import annotations
 
 import contextlib
+import functools
 from collections.abc import Sequence
 from typing import Any, Protocol
 
@@ -66,6 +67,12 @@ class Runner(Protocol):
     def scan(self, rows: np.ndarray, u: np.ndarray, theta: np.ndarray) -> tuple: ...
 
     def rss(self, rows: np.ndarray, theta: np.ndarray) -> np.ndarray: ...
+
+    @functools.cached_property
+    def shared(self) -> bool:
+        """Whether the lean solve's bases serve every channel (found once, when first
+        needed: a plain fit never asks)."""
+        return shares_channels(self.problem)
 
     def floor_rss(self, rows: np.ndarray) -> np.ndarray: ...  # residuals used x floor^2
 
@@ -440,14 +447,19 @@ class _Single:
         self.dtype = problem.views[0].target.dtype  # a NumPy dtype
         used = sum(int(np.sum(np.asarray(v.sqrt_w) > 0)) for v in problem.views)
         self._floor_rss = used * floor**2
-        self._rss_at: dict[bytes, float] = {}  # the separable solves' results' sums
+        # The separable solves' results: their sums of squares, and the lean ones' what
+        # gives the Jacobian there where the closed form holds (``_lean.tangents_at``).
+        self._ended: dict[bytes, tuple[float, tuple | None]] = {}
         # The default solver's separable phase takes the lean solve first (``_lean``).
         self.lean = isinstance(solver, BoundedLevenbergMarquardt) and lean_applies(
             problem, self.dtype
         )
-        self.shared = self.lean and shares_channels(problem)
-        # What gives the Jacobian at the lean solves' valid results (``_lean.tangents_at``).
-        self._jacobian_at: dict[bytes, tuple] = {}
+
+    @functools.cached_property
+    def shared(self) -> bool:
+        """Whether the lean solve's bases serve every channel (found once, when first
+        needed: a plain fit never asks)."""
+        return shares_channels(self.problem)
 
     def floor_rss(self, rows: np.ndarray) -> np.ndarray:
         return np.full(len(rows), self._floor_rss)
@@ -473,15 +485,13 @@ class _Single:
             )
             steps = np.asarray(steps) + spent  # on the host: no program for a sum
         out = _rows(theta, code, steps, valid)
-        self._rss_at[out[0][0].tobytes()] = float(rss)
-        if at is not None and out[3][0]:
-            self._jacobian_at[out[0][0].tobytes()] = at
+        self._ended[out[0][0].tobytes()] = (float(rss), at if out[3][0] else None)
         return out
 
     def summary(self, theta: np.ndarray) -> Summary:
         """The report's reductions at the final ``theta`` (natural), from a lean solve's
         Jacobian where one ended there."""
-        at = self._jacobian_at.get(theta.tobytes())
+        _, at = self._ended.get(theta.tobytes(), (None, None))
         if at is None:
             return _summarize(theta, self.problem)
         return _summarize_lean(theta, self.problem, at)
@@ -495,9 +505,9 @@ class _Single:
         return _rows(*out)
 
     def rss(self, rows: np.ndarray, theta: np.ndarray) -> np.ndarray:
-        known = self._rss_at.get(np.asarray(theta[0]).tobytes())
+        known = self._ended.get(np.asarray(theta[0]).tobytes())
         if known is not None:  # where a separable solve ended: no program of its own
-            return np.array([known])
+            return np.array([known[0]])
         return np.array([_rss(self._u(theta), self.problem)])
 
 
