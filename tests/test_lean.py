@@ -210,30 +210,14 @@ def test_at_the_truth_the_lean_step_is_nothing(case, monkeypatch):
     assert float(jnp.max(jnp.abs(step) / jnp.abs(u))) <= 1e-13
 
 
-MONO = (
-    "mono",
-    [
-        (
-            ds.lecture_scene(
-                channels="mono",
-                geometry=ds.Sphere(),
-                viewport=ds.Viewport(40, 40),
-                material=ds.Material(diffuse=0.5, specular=0.5, shininess=40.0),
-            ),
-            np.asarray(
-                ds.render(
-                    ds.lecture_scene(
-                        channels="mono",
-                        geometry=ds.Sphere(),
-                        viewport=ds.Viewport(40, 40),
-                        material=ds.Material(diffuse=0.6, specular=0.7, shininess=25.0),
-                    )
-                )
-            ),
-        )
-    ],
-    SPEC,
-)
+def mono(diffuse, specular, shininess):
+    m = ds.Material(diffuse=diffuse, specular=specular, shininess=shininess)
+    return ds.lecture_scene(
+        channels="mono", geometry=ds.Sphere(), viewport=ds.Viewport(40, 40), material=m
+    )
+
+
+MONO = ("mono", [(mono(0.5, 0.5, 40.0), np.asarray(ds.render(mono(0.6, 0.7, 25.0))))], SPEC)
 
 
 def dim(**kw):
