@@ -45,6 +45,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
+from . import _xla
 from ._lru import lookup, while_alive
 
 _FOLDER: Path | None = None
@@ -430,7 +431,7 @@ def exportable(fn: Callable) -> Callable:
                     run = _export(key, program, _flat(fn, statics), arrays)
                 if run is not None:
                     return run(*arrays)
-        run = lookup(runs, statics, lambda: jax.jit(_flat(fn, statics)), entries=MAX_STRUCTURES)
+        run = lookup(runs, statics, lambda: _xla.jit(_flat(fn, statics)), entries=MAX_STRUCTURES)
         return run(*arrays)
 
     call.runs = runs  # type: ignore[attr-defined]
@@ -466,7 +467,7 @@ def _loaded(key: str, program: str, leaves: list) -> Any:
     try:
         if header != _header(key, payload):
             raise ValueError("not whole, or not of this key")
-        run = jax.jit(jax.export.deserialize(bytearray(payload)).call)
+        run = _xla.jit(jax.export.deserialize(bytearray(payload)).call)
         first = run(*leaves)
     except Exception:  # noqa: BLE001  (a damaged or foreign file: exported anew)
         with contextlib.suppress(OSError):
@@ -487,7 +488,7 @@ def _export(key: str, program: str, flat: Callable, arrays: list) -> Callable | 
         _NOT_EXPORTED.add(key)
         return None
     _write(_path(key, program), _header(key, data) + data)
-    run = _RUNS[key] = jax.jit(exported.call)
+    run = _RUNS[key] = _xla.jit(exported.call)
     return run
 
 

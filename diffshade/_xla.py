@@ -1,4 +1,4 @@
-"""XLA flags that make diffshade's kernels fast on CPU.
+"""XLA flags and compiler options that make diffshade's kernels fast on CPU.
 
 Measured on the project's 2-core machines (AMD EPYC, AVX2;
 ``experiments/bench_forward.py`` prints the comparison): XLA's YNNPACK reduction
@@ -6,6 +6,14 @@ fusions made the reverse-mode gradient of an image loss 2.8x slower than XLA's o
 reduction loops. The flag changes code generation only, not results beyond rounding.
 XLA reads its flags once, when its CPU backend starts, so they must be set before the
 first JAX computation of the process.
+
+The fit's programs (:func:`jit`, for ``_export.exportable``) are compiled with
+:data:`FIT_OPTIONS`, per program: XLA's CPU fusion emitters turned off, its older
+elemental emitters taking their place. The lean solve at 128x128 (100 fusions, most of
+them small) then compiles in about 0.6x the time and runs in about 0.8x
+(``experiments/bench_fit.py`` compares the two in one process). The forward model's
+programs keep XLA's defaults: the smooth-shaded mesh's shading ran 1.4x slower with
+the option set process-wide.
 """
 
 from __future__ import annotations
@@ -40,6 +48,33 @@ def set_cpu_flags(warn: bool = True) -> bool:
     extra = [f for f in CPU_FLAGS if f.split("=")[0] not in names]
     os.environ["XLA_FLAGS"] = " ".join([current, *extra]).strip()
     return True
+
+
+# Compiler options of the fit's programs (see the module's docstring); an XLA that does
+# not know one rejects the compilation, and :func:`jit` then compiles without them.
+FIT_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+_options_known = [True]
+
+
+def jit(fn: Any) -> Any:
+    """``jax.jit(fn)`` compiled with :data:`FIT_OPTIONS`, or without them where this
+    XLA has no such option (found at the first compilation, then for the process)."""
+    import jax  # noqa: PLC0415
+
+    with_options = jax.jit(fn, compiler_options=FIT_OPTIONS)
+    plain = jax.jit(fn)
+
+    def call(*args: Any) -> Any:
+        if _options_known[0]:
+            try:
+                return with_options(*args)
+            except jax.errors.JaxRuntimeError as e:
+                if "No such compile option" not in str(e):
+                    raise
+                _options_known[0] = False
+        return plain(*args)
+
+    return call
 
 
 def materialized(tree: Any, flag: Any) -> Any:

@@ -15,7 +15,7 @@ import optimistix as optx
 import pytest
 
 import diffshade as ds
-from diffshade import _engine, _export, _params, _report
+from diffshade import _engine, _export, _params, _report, _xla
 
 FREE = "material.diffuse,material.specular,material.shininess"
 V = ds.Viewport(40, 40)
@@ -149,7 +149,9 @@ def test_a_damaged_file_is_exported_anew(folder, traces, damage):
 
 def test_programs_of_the_same_arguments_are_told_apart_by_name(folder, problems):
     fit()
-    theta, problem = jax.numpy.asarray([0.5, 0.4, 0.3, 0.9, 0.8, 0.7, 25.0]), problems[-1]
+    # Off the truth (shininess 20, not 25): there the sum of squares is the residuals'
+    # rounding, whose bits depend on the code XLA generates for each program.
+    theta, problem = jax.numpy.asarray([0.5, 0.4, 0.3, 0.9, 0.8, 0.7, 20.0]), problems[-1]
     rss = _engine._rss_jit(theta, problem)
     summary = _report._summarize(theta, problem)
     assert np.shape(rss) == () and isinstance(summary, _report.Summary)
@@ -162,7 +164,10 @@ def test_under_an_outer_transform_the_program_is_traced_in_it(folder, problems):
     thetas = jax.numpy.asarray([[0.5, 0.4, 0.3, 0.9, 0.8, 0.7, s] for s in (20.0, 25.0)])
     batched = jax.vmap(lambda th: _engine._rss_jit(th, problem))(thetas)
     each = [_engine._rss_jit(th, problem) for th in thetas]
-    np.testing.assert_allclose(batched, each, rtol=1e-12)
+    # At the truth the sum of squares is the residuals' rounding (about 1e-30), whose bits
+    # depend on the code generated: the program traced under vmap compiles with XLA's
+    # defaults, the exported one with ``_xla.FIT_OPTIONS``. 1e-24 is far below any misfit.
+    np.testing.assert_allclose(batched, each, rtol=1e-12, atol=1e-24)
     assert float(each[1]) < 1e-20 < float(each[0])  # the truth, and another shininess
 
 
@@ -469,3 +474,19 @@ def test_equal_values_that_trace_apart_are_other_structures(kept, request):
 
     got = [radius(xi, GlutSphere(radius=r)) for r in (2, 2.0)]
     assert [g.dtype.kind for g in got] == ["i", "f"]
+
+
+def test_the_fit_programs_compile_with_their_options_and_without_where_unknown(monkeypatch):
+    """``_xla.jit`` (every program that ``exportable`` makes) passes ``FIT_OPTIONS`` to
+    XLA, which knows them; an option that this XLA does not know is found at the first
+    compilation, which is then done without the options, for the rest of the process."""
+    monkeypatch.setattr(_xla, "_options_known", [True])
+    x = jax.numpy.arange(3.0)
+    np.testing.assert_array_equal(_xla.jit(lambda v: 2 * v + 1)(x), [1.0, 3.0, 5.0])
+    assert _xla._options_known == [True]  # compiled with FIT_OPTIONS
+    monkeypatch.setattr(_xla, "FIT_OPTIONS", {"xla_cpu_no_such_option_at_all": True})
+    with pytest.raises(jax.errors.JaxRuntimeError, match="No such compile option"):
+        jax.jit(lambda v: 3 * v, compiler_options=_xla.FIT_OPTIONS)(x)  # as XLA says it
+    np.testing.assert_array_equal(_xla.jit(lambda v: 3 * v)(x), [0.0, 3.0, 6.0])
+    assert _xla._options_known == [False]
+    np.testing.assert_array_equal(_xla.jit(lambda v: v - 1)(x), [-1.0, 0.0, 1.0])
