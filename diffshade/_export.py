@@ -381,12 +381,14 @@ def _split_all(args: tuple) -> tuple | None:
 
 
 def _flat(fn: Callable, statics: tuple[_Static, ...]) -> Callable:
-    """``fn`` on its arguments' arrays, in order (the rest from ``statics``)."""
+    """``fn`` on its arguments' arrays, in order (the rest from ``statics``), named as
+    ``fn`` (JAX's logs and compile events name a program by its function)."""
 
     def flat(*arrays: Any) -> Any:
         it = iter(arrays)
         return fn(*(static.rebuild(it) for static in statics))
 
+    flat.__name__ = flat.__qualname__ = fn.__name__
     return flat
 
 
@@ -431,8 +433,32 @@ def exportable(fn: Callable) -> Callable:
                     run = _export(key, program, _flat(fn, statics), arrays)
                 if run is not None:
                     return run(*arrays)
-        run = lookup(runs, statics, lambda: _xla.jit(_flat(fn, statics)), entries=MAX_STRUCTURES)
-        return run(*arrays)
+        return _jitted(fn, runs, statics)(*arrays)
+
+    call.runs = runs  # type: ignore[attr-defined]
+    return call
+
+
+def _jitted(fn: Callable, runs: dict, statics: tuple[_Static, ...]) -> Callable:
+    """``fn``'s program for the arguments' rest ``statics``, compiled with
+    ``_xla.FIT_OPTIONS`` (made once per rest: ``runs``, the latest MAX_STRUCTURES)."""
+    return lookup(runs, statics, lambda: _xla.jit(_flat(fn, statics)), entries=MAX_STRUCTURES)
+
+
+def compiled(fn: Callable) -> Callable:
+    """``fn`` jitted as :func:`exportable` jits it (arrays traced, all else static,
+    compiled with ``_xla.FIT_OPTIONS``), but never exported: for a program whose
+    results ``jax.export`` cannot serialize (the ray cast's fragments)."""
+    jitted = eqx.filter_jit(fn)
+    runs: dict[tuple[_Static, ...], tuple[Callable, int]] = {}
+
+    @functools.wraps(fn)
+    def call(*args: Any) -> Any:
+        parts = _split_all(args)
+        if parts is None:
+            return jitted(*args)
+        _, arrays, statics = parts
+        return _jitted(fn, runs, statics)(*arrays)
 
     call.runs = runs  # type: ignore[attr-defined]
     return call

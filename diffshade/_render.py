@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._export import compiled
 from ._geometry import (
     Footprints,
     Fragments,
@@ -75,8 +76,10 @@ def fragments(scene: Scene) -> Fragments:
     raise ValueError(f"Scene.geometry: no renderer for {type(scene.geometry).__name__}")
 
 
-# The analytic ray cast is many small operations: compiled, it is one call.
-_sphere_fragments = eqx.filter_jit(sphere_fragments)
+# The analytic ray cast is many small operations: compiled, it is one call. With
+# ``_xla.FIT_OPTIONS`` it compiles in about half the time (0.17-0.18 s against 0.30-0.34 s
+# at 128x128), its fragments the same bits, its run time the same at 512x512.
+_sphere_fragments = compiled(sphere_fragments)
 _sphere_footprints = eqx.filter_jit(footprints)
 
 # Rasterized meshes by geometry and camera: fitting and rendering the same mesh from the

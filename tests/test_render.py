@@ -272,7 +272,7 @@ def test_scenes_that_differ_in_lighting_share_the_compiled_ray_cast():
     traced = jax.jit(lambda d: ds.render(eqx.tree_at(lambda t: t.material.diffuse, s, d)))
     np.testing.assert_allclose(traced(s.material.diffuse), ds.render(s), rtol=1e-12)
     a = ds.fragments(s)
-    before = _render._sphere_fragments._cached._cache_size()
+    before = len(_render._sphere_fragments.runs)  # one program per rest of the arguments
     lit = eqx.tree_at(
         lambda t: (t.lights, t.material),
         s,
@@ -282,7 +282,7 @@ def test_scenes_that_differ_in_lighting_share_the_compiled_ray_cast():
         ),
     )
     b = ds.fragments(lit)
-    assert _render._sphere_fragments._cached._cache_size() == before
+    assert len(_render._sphere_fragments.runs) == before
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 

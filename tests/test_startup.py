@@ -155,13 +155,22 @@ def test_unknown_names_and_private_modules():
 
 
 # A fit's own programs: the render, the ray cast or the mesh's rasterization, and the
-# solves and summaries (made by ``_export.exportable``, traced as ``flat``; a batch's
-# are ``_solve_items_impl``, ``_rss_items`` and ``_summarize_items``).
+# solves and summaries (made by ``_export.exportable``, each named as its function; a
+# batch's are ``_solve_items_impl``, ``_rss_items`` and ``_summarize_items``).
+FIT_PROGRAMS = {
+    "_solve_lean",
+    "_summarize_lean",
+    "_solve_separable",
+    "_solve_plain",
+    "_rss_jit",
+    "shininess_scan",
+    "summarize",
+}
 OWN_PROGRAMS = {
     "_render",
     "sphere_fragments",
     "_mesh_stage",
-    "flat",
+    *FIT_PROGRAMS,
     "_solve_items_impl",
     "_rss_items",
     "_summarize_items",
@@ -223,6 +232,11 @@ else:
     # The listener heard the stages it must have (not vacuous where JAX is silent).
     assert names[0] == "_render", lowered
     assert ("_mesh_stage" if geometry == "GlutSphere" else "sphere_fragments") in names
-    assert ("_solve_items_impl" if "fit_batch" in call else "flat") in names
+    if "fit_batch" in call:
+        assert "_solve_items_impl" in names, lowered
+    else:
+        assert FIT_PROGRAMS & set(names), lowered
     if geometry == "Sphere" and call.startswith("ds.fit(("):
-        assert names == ["_render", "sphere_fragments", "flat", "flat"], lowered
+        # float64 takes the lean solve and its summary; float32 the separable solve.
+        solve = ["_solve_lean", "_summarize_lean"] if x64 else ["_solve_separable", "summarize"]
+        assert names == ["_render", "sphere_fragments", *solve], lowered
