@@ -17,7 +17,9 @@ first's exported programs and their compiled code from JAX's persistent cache. A
 term the image lacks (``bench_bounds``): a Lambert target fitted with specular and
 shininess free, against the diffuse-only fit, and ``ds.select_model`` on it. And the
 demo's fit (``bench_demo``): a smooth-shaded glut sphere, solved per vertex and on the
-pixels.
+pixels. And the compiler options of the fit's programs (``bench_options``): the lean
+solve's program compiled with ``_xla.FIT_OPTIONS`` and with XLA's defaults, in one
+process.
 
 Run: ``python experiments/bench_fit.py [--size 128] [--repeat 15] [--out FILE.json]``.
 """
@@ -606,6 +608,66 @@ def bench_adam(ds, target, size, cap=5000, lr=1e-2):
     }
 
 
+def bench_options(ds, target, size, repeat: int) -> dict:
+    """The lean solve's program (``ds.fit``'s default, ``_lean.lean_solve``) compiled with
+    ``_xla.FIT_OPTIONS`` (as ``ds.fit`` compiles it) and with XLA's defaults, in this
+    process on the same problem: each compiled twice (alternating; the faster kept), then
+    run alternately ``repeat * 10`` times each (medians), with their results compared."""
+    import equinox as eqx  # noqa: PLC0415
+    import jax  # noqa: PLC0415
+
+    from diffshade import _engine, _lean, _xla  # noqa: PLC0415
+
+    seen = []
+    program = _engine._solve_lean
+
+    def spy(*a):
+        seen.append(a)
+        return program(*a)
+
+    _engine._solve_lean = spy
+    try:
+        ds.fit((scene(ds, TRUTH * FACTORS, size), target), FREE)
+    finally:
+        _engine._solve_lean = program
+    problem, u0, solver, _, shared = seen[0]
+    arrays, rest = eqx.partition(problem, eqx.is_array)
+    options = {"FIT_OPTIONS": _xla.FIT_OPTIONS, "XLA defaults": None}
+    compiled, compile_s = {}, {k: [] for k in options}
+    for k in range(2):
+        for label, opts in options.items():
+            # Another tolerance each round (below rounding): a program of its own to compile.
+            def run(a, u, k=k):
+                problem = eqx.combine(a, rest)
+                return _lean.lean_solve(
+                    problem, u, solver.rtol + k * 1e-300, solver.atol, 256, shared
+                )[:5]
+
+            lowered = jax.jit(run, compiler_options=opts).lower(arrays, u0)
+            t = time.perf_counter()
+            compiled[label] = lowered.compile()
+            compile_s[label].append(time.perf_counter() - t)
+    times = {k: [] for k in options}
+    for _ in range(repeat * 10):
+        for label, c in compiled.items():
+            t = time.perf_counter()
+            jax.block_until_ready(c(arrays, u0))
+            times[label].append(time.perf_counter() - t)
+    outs = {label: [np.asarray(x) for x in c(arrays, u0)] for label, c in compiled.items()}
+    a, b = outs.values()
+    out = {
+        label: {"compile_seconds": min(compile_s[label]), "seconds": float(np.median(times[label]))}
+        for label in options
+    }
+    out["compile_ratio"] = (
+        out["FIT_OPTIONS"]["compile_seconds"] / out["XLA defaults"]["compile_seconds"]
+    )
+    out["run_ratio"] = out["FIT_OPTIONS"]["seconds"] / out["XLA defaults"]["seconds"]
+    out["steps"] = [int(a[2]), int(b[2])]
+    out["max_relative_difference"] = float(np.max(np.abs(a[0] / b[0] - 1)))
+    return out
+
+
 MINIMAL_LM = """
 import sys, time, json, numpy as np, jax, jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
@@ -814,6 +876,7 @@ def main() -> None:
     bounds = bench_bounds(ds, args.size, args.repeat)
     demo = bench_demo(ds, max(3, args.repeat // 3))
     results["diffshade default fit"].update(warm_with_cache(ds, target, args.size, args.repeat))
+    options = bench_options(ds, target, args.size, args.repeat)
     default = results["diffshade default fit"]
     print(
         f"fit benchmark: {args.size}x{args.size} analytic sphere, 7 free parameters, "
@@ -894,6 +957,15 @@ def main() -> None:
         f"a fresh process {first_sel:.2f} s, {first_sel / first_fit:.2f}x that candidate's "
         "first fit"
     )
+    fo, xd = options["FIT_OPTIONS"], options["XLA defaults"]
+    print(
+        "  the lean solve's program with _xla.FIT_OPTIONS (as ds.fit compiles it) against "
+        f"XLA's defaults, in this process: compile {fo['compile_seconds']:.2f} s against "
+        f"{xd['compile_seconds']:.2f} s ({options['compile_ratio']:.2f}x), run "
+        f"{1e3 * fo['seconds']:.2f} ms against {1e3 * xd['seconds']:.2f} ms "
+        f"({options['run_ratio']:.2f}x); steps {options['steps']}, values apart by "
+        f"{options['max_relative_difference']:.1e} at most"
+    )
     print(
         "  the demo's fit (glut sphere, smooth, 500x500), warm solves (medians), against the "
         f"{args.size}x{args.size} analytic default solve:"
@@ -916,6 +988,7 @@ def main() -> None:
                 "first": first,
                 "bounds": bounds,
                 "demo": demo,
+                "fit options": options,
             },
         )
 
