@@ -875,8 +875,9 @@ def main() -> None:
     first = bench_first(args.size)
     bounds = bench_bounds(ds, args.size, args.repeat)
     demo = bench_demo(ds, max(3, args.repeat // 3))
-    results["diffshade default fit"].update(warm_with_cache(ds, target, args.size, args.repeat))
+    # Before warm_with_cache, which leaves JAX's cache on a folder that it then removes.
     options = bench_options(ds, target, args.size, args.repeat)
+    results["diffshade default fit"].update(warm_with_cache(ds, target, args.size, args.repeat))
     default = results["diffshade default fit"]
     print(
         f"fit benchmark: {args.size}x{args.size} analytic sphere, 7 free parameters, "
