@@ -124,10 +124,10 @@ def shares_channels(problem: _Problem) -> bool:
     may change the rest."""
     C = problem.views[0].target.shape[-1]
     K = len(problem.linear)
+    if K in varying_columns(problem):  # one channel too: the rest then varies with u
+        return False
     if C == 1:
         return True
-    if K in varying_columns(problem):
-        return False
     linear = [problem.params[k] for k in problem.linear]
     names = {p.name for p in linear}
     for v in problem.views:

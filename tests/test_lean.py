@@ -364,3 +364,44 @@ def test_reduced_newton_ends_on_the_minimum_or_exactly_on_the_bound(target):
         # On the bound x = 0, the other coordinate minimizes along it: 2 - 1/2.
         assert float(sol.value[0]) == 0.0
         np.testing.assert_allclose(sol.value[1], 1.5, rtol=1e-10)
+
+
+def test_a_mono_fit_whose_attenuation_moves_the_fixed_rest(monkeypatch):
+    """One channel shares its bases trivially, but a light's attenuation changes the fixed
+    rest too (the light's parts whose material color is not free: here its ambient times
+    the material's), so the target less that rest varies with the nonlinear parameters
+    and the bases cannot be taken as shared (``ds.fit`` raised on such a mono scene: the
+    solve stacked the shared bases with the per-channel rest)."""
+
+    def scene(diffuse, specular, shininess, emission, attenuation):
+        return ds.Scene(
+            viewport=ds.Viewport(40, 40),
+            geometry=ds.Sphere(),
+            channels="mono",
+            lights=[
+                ds.Light(
+                    position=(1.5, 1.5, 2.5, 1.0),
+                    ambient=0.3,
+                    linear_attenuation=attenuation,
+                )
+            ],
+            material=ds.Material(
+                diffuse=diffuse,
+                specular=specular,
+                shininess=shininess,
+                emission=emission,
+                ambient=0.2,
+            ),
+        )
+
+    truth = [0.5, 0.4, 20.0, 0.05, 0.15]
+    free = SPEC + ",material.emission,lights[0].linear_attenuation"
+    views = [(scene(0.4, 0.5, 30.0, 0.1, 0.1), np.asarray(ds.render(scene(*truth))))]
+    (problem, *_, shared), lean = captured(views, free, monkeypatch)
+    assert len(problem.linear) in _lean.varying_columns(problem)  # the rest moves
+    assert not shared
+    monkeypatch.setattr(_engine, "lean_applies", lambda *a: False)
+    general = ds.fit(views, free)
+    assert lean.status == general.status == "successful"
+    for r in (lean, general):
+        np.testing.assert_allclose(r.values, truth, rtol=1e-8)
