@@ -30,7 +30,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _xla
 from ._engine import (
     MAX_STEPS,
     SUCCESSFUL,
@@ -41,7 +40,6 @@ from ._engine import (
     shininess_scan,
     to_solved,
 )
-from ._export import compiled
 from ._fit import (
     _as_views,
     _CompileClock,
@@ -174,8 +172,9 @@ def _solve_items_impl(
 
 # jax.jit rather than eqx.filter_jit: its calls return at once, so the shards of a batch
 # run on their devices at the same time (filter_jit waits for each result). The batch's
-# programs compile with ``_xla.FIT_OPTIONS``, as a single fit's do.
-_solve_jit = _xla.jit(
+# programs keep XLA's defaults, not ``_xla.FIT_OPTIONS``: with them, bench_batch's 1000
+# vmapped fits compiled in 0.77x the time but solved in 1.11x (three alternating pairs).
+_solve_jit = jax.jit(
     _solve_items_impl,
     static_argnames=("solver_static", "max_steps", "separable", "plain"),
 )
@@ -205,10 +204,10 @@ def _scan_items_impl(batch, arrays, u, theta):
     return jax.vmap(one)(arrays, u, theta)
 
 
-_scan_items = _xla.jit(_scan_items_impl)
+_scan_items = jax.jit(_scan_items_impl)
 
 
-@compiled
+@eqx.filter_jit
 def _rss_items(batch, arrays, theta):
     def one(a, th):
         return _sum_of_squares(_residuals(th, _item_problem(batch, a)))
@@ -216,7 +215,7 @@ def _rss_items(batch, arrays, theta):
     return jax.vmap(one)(arrays, theta)
 
 
-@compiled
+@eqx.filter_jit
 def _summarize_items(batch, arrays, theta):
     """Per item: the report's reductions at the optimum (``_report.summarize``)."""
     return jax.vmap(lambda a, th: summarize(th, _item_problem(batch, a), False))(arrays, theta)

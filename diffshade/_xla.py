@@ -56,14 +56,13 @@ FIT_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 _options_known = [True]
 
 
-def jit(fn: Any, **kw: Any) -> Any:
-    """``jax.jit(fn, **kw)`` compiled with :data:`FIT_OPTIONS`, or without them where
-    this XLA has no such option (found at the first compilation, then for the
-    process)."""
+def jit(fn: Any) -> Any:
+    """``jax.jit(fn)`` compiled with :data:`FIT_OPTIONS`, or without them where this
+    XLA has no such option (found at the first compilation, then for the process)."""
     import jax  # noqa: PLC0415
 
-    with_options = jax.jit(fn, compiler_options=FIT_OPTIONS, **kw)
-    plain = jax.jit(fn, **kw)
+    with_options = jax.jit(fn, compiler_options=FIT_OPTIONS)
+    plain = jax.jit(fn)
 
     def call(*args: Any) -> Any:
         if _options_known[0]:
