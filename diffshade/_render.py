@@ -78,7 +78,8 @@ def fragments(scene: Scene) -> Fragments:
 
 # The analytic ray cast is many small operations: compiled, it is one call. With
 # ``_xla.FIT_OPTIONS`` it compiles in about half the time (0.17-0.18 s against 0.30-0.34 s
-# at 128x128), its fragments the same bits, its run time the same at 512x512.
+# at 128x128) to the same fragments bit for bit; it runs in 0.76 against 0.66 ms at
+# 128x128 and in the same time at 512x512 (a fit computes its fragments once).
 _sphere_fragments = compiled(sphere_fragments)
 _sphere_footprints = eqx.filter_jit(footprints)
 
