@@ -278,11 +278,13 @@ def main() -> None:
         print(json.dumps(measure(args.size, args.repeat)))
         return
     sys.path.insert(0, str(HERE.parent))
-    from diffshade._xla import CPU_FLAGS  # noqa: PLC0415
+    from diffshade._xla import _jaxlib_version, known_flags  # noqa: PLC0415
 
     # Alternate the configurations (A B A B) and keep each timing's best median, so that
     # a burst of load from elsewhere on the machine does not decide the comparison.
-    configs = {"diffshade CPU_FLAGS": " ".join(CPU_FLAGS), "XLA default flags": ""}
+    # The flags ds.set_cpu_flags() adds: those of CPU_FLAGS this jaxlib knows.
+    flags = " ".join(known_flags(_jaxlib_version()))
+    configs = {"diffshade CPU_FLAGS": flags, "XLA default flags": ""}
     results: dict = {}
     for _ in range(args.rounds):
         for label, flags in configs.items():

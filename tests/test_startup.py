@@ -240,3 +240,22 @@ else:
         # float64 takes the lean solve and its summary; float32 the separable solve.
         solve = ["_solve_lean", "_summarize_lean"] if x64 else ["_solve_separable", "summarize"]
         assert names == ["_render", "sphere_fragments", *solve], lowered
+
+
+def test_the_cpu_flags_are_those_the_installed_xla_knows():
+    """XLA aborts a process whose ``XLA_FLAGS`` names a flag that it does not know (jaxlib
+    0.6.2 and 0.8.0 on the YNNPACK flag): ``set_cpu_flags`` adds a flag only from the
+    release :data:`_xla.FLAG_SINCE` gives, and none for a release it cannot read. With
+    this jaxlib, a fresh process gets the flags and computes."""
+    from diffshade import _xla
+
+    assert _xla.known_flags((0, 8, 0)) == [] and _xla.known_flags((0, 6, 2)) == []
+    assert _xla.known_flags((0, 8, 1)) == _xla.known_flags((0, 10, 2)) == list(_xla.CPU_FLAGS)
+    assert _xla.known_flags(()) == []
+    code = (
+        "import os\nos.environ.pop('XLA_FLAGS', None)  # this suite's, inherited\n"
+        "import diffshade as ds\nassert ds.set_cpu_flags()\nimport jax\n"
+        "jax.numpy.zeros(1).block_until_ready()\nresult = os.environ['XLA_FLAGS'].split()"
+    )
+    flags = _loaded_after(code)["result"]
+    assert flags == _xla.known_flags(_xla._jaxlib_version())
