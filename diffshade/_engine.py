@@ -68,12 +68,6 @@ class Runner(Protocol):
 
     def rss(self, rows: np.ndarray, theta: np.ndarray) -> np.ndarray: ...
 
-    @functools.cached_property
-    def shared(self) -> bool:
-        """Whether the lean solve's bases serve every channel (found once, when first
-        needed: a plain fit never asks)."""
-        return shares_channels(self.problem)
-
     def floor_rss(self, rows: np.ndarray) -> np.ndarray: ...  # residuals used x floor^2
 
 
