@@ -19,7 +19,6 @@ process-wide), and so do ``fit_batch``'s vmapped solves (0.9x the throughput wit
 
 from __future__ import annotations
 
-import itertools
 import os
 import warnings
 from typing import Any
@@ -30,24 +29,6 @@ CPU_FLAGS = ("--xla_cpu_experimental_ynn_fusion_type=-reduce",)
 # XLA_FLAGS aborts the process when its backend starts: jaxlib 0.6.2 and 0.8.0 do so on
 # the YNNPACK flag, 0.8.1 to 0.10.2 accept it (each release's wheel tried).
 FLAG_SINCE = {"--xla_cpu_experimental_ynn_fusion_type": (0, 8, 1)}
-
-
-def _jaxlib_version() -> tuple[int, ...]:
-    """The installed jaxlib's release as numbers (``0.10.2`` -> ``(0, 10, 2)``), read
-    from its metadata (no import)."""
-    from importlib.metadata import PackageNotFoundError, version  # noqa: PLC0415
-
-    try:
-        text = version("jaxlib")
-    except PackageNotFoundError:
-        return ()
-    numbers = []
-    for part in text.split(".")[:3]:
-        digits = "".join(itertools.takewhile(str.isdigit, part))
-        if not digits:
-            break
-        numbers.append(int(digits))
-    return tuple(numbers)
 
 
 def known_flags(jaxlib: tuple[int, ...]) -> list[str]:
@@ -66,6 +47,7 @@ def set_cpu_flags(warn: bool = True) -> bool:
     effect).
     """
     from jax._src import xla_bridge  # noqa: PLC0415
+    from jax._src.lib import version as jaxlib  # the installed jaxlib's, as numbers
 
     if xla_bridge.backends_are_initialized():
         if not warn:
@@ -78,7 +60,7 @@ def set_cpu_flags(warn: bool = True) -> bool:
         return False
     current = os.environ.get("XLA_FLAGS", "")
     names = {f.split("=")[0] for f in current.split()}
-    extra = [f for f in known_flags(_jaxlib_version()) if f.split("=")[0] not in names]
+    extra = [f for f in known_flags(jaxlib) if f.split("=")[0] not in names]
     os.environ["XLA_FLAGS"] = " ".join([current, *extra]).strip()
     return True
 

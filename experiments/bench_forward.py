@@ -278,12 +278,14 @@ def main() -> None:
         print(json.dumps(measure(args.size, args.repeat)))
         return
     sys.path.insert(0, str(HERE.parent))
-    from diffshade._xla import _jaxlib_version, known_flags  # noqa: PLC0415
+    from jax._src.lib import version as jaxlib  # noqa: PLC0415
+
+    from diffshade._xla import known_flags  # noqa: PLC0415
 
     # Alternate the configurations (A B A B) and keep each timing's best median, so that
     # a burst of load from elsewhere on the machine does not decide the comparison.
     # The flags ds.set_cpu_flags() adds: those of CPU_FLAGS this jaxlib knows.
-    flags = " ".join(known_flags(_jaxlib_version()))
+    flags = " ".join(known_flags(jaxlib))
     configs = {"diffshade CPU_FLAGS": flags, "XLA default flags": ""}
     results: dict = {}
     for _ in range(args.rounds):

@@ -247,6 +247,8 @@ def test_the_cpu_flags_are_those_the_installed_xla_knows():
     0.6.2 and 0.8.0 on the YNNPACK flag): ``set_cpu_flags`` adds a flag only from the
     release :data:`_xla.FLAG_SINCE` gives, and none for a release it cannot read. With
     this jaxlib, a fresh process gets the flags and computes."""
+    from jax._src import lib as jax_lib
+
     from diffshade import _xla
 
     assert _xla.known_flags((0, 8, 0)) == [] and _xla.known_flags((0, 6, 2)) == []
@@ -258,4 +260,4 @@ def test_the_cpu_flags_are_those_the_installed_xla_knows():
         "jax.numpy.zeros(1).block_until_ready()\nresult = os.environ['XLA_FLAGS'].split()"
     )
     flags = _loaded_after(code)["result"]
-    assert flags == _xla.known_flags(_xla._jaxlib_version())
+    assert flags == _xla.known_flags(jax_lib.version)
