@@ -160,6 +160,31 @@ def median_time(f: Callable[[], Any], repeat: int) -> float:
     return statistics.median(samples(f, min_repeat=repeat, max_repeat=repeat))
 
 
+def first_call_arguments(module: Any, name: str, run: Callable[[], Any], **replaced: Any):
+    """The arguments of the first call of ``module.name`` while ``run()`` runs (the
+    function itself still runs), with ``module``'s other attributes in ``replaced`` set
+    for the while; all put back afterwards. For a fit's program: its problem as
+    ``ds.fit`` builds it."""
+    seen = []
+    real = getattr(module, name)
+
+    def spy(*args: Any) -> Any:
+        seen.append(args)
+        return real(*args)
+
+    saved = {k: getattr(module, k) for k in replaced}
+    setattr(module, name, spy)
+    for k, v in replaced.items():
+        setattr(module, k, v)
+    try:
+        run()
+    finally:
+        setattr(module, name, real)
+        for k, v in saved.items():
+            setattr(module, k, v)
+    return seen[0]
+
+
 def _clean(x: Any) -> Any:
     """JSON-safe: NumPy scalars to Python, non-finite floats to None."""
     if isinstance(x, dict):

@@ -618,19 +618,8 @@ def bench_options(ds, target, size, repeat: int) -> dict:
 
     from diffshade import _engine, _lean, _xla  # noqa: PLC0415
 
-    seen = []
-    program = _engine._solve_lean
-
-    def spy(*a):
-        seen.append(a)
-        return program(*a)
-
-    _engine._solve_lean = spy
-    try:
-        ds.fit((scene(ds, TRUTH * FACTORS, size), target), FREE)
-    finally:
-        _engine._solve_lean = program
-    problem, u0, solver, _, shared = seen[0]
+    fit = lambda: ds.fit((scene(ds, TRUTH * FACTORS, size), target), FREE)  # noqa: E731
+    problem, u0, solver, _, shared = _common.first_call_arguments(_engine, "_solve_lean", fit)
     arrays, rest = eqx.partition(problem, eqx.is_array)
     options = {"FIT_OPTIONS": _xla.FIT_OPTIONS, "XLA defaults": None}
     compiled, compile_s = {}, {k: [] for k in options}

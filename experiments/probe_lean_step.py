@@ -47,20 +47,13 @@ def capture_problem(ds, start, target, free):
     its separable solve program is called with: ``(problem, u0, solver, max_steps)``."""
     from diffshade import _engine  # noqa: PLC0415
 
-    seen = []
-    program, lean = _engine._solve_separable, _engine.lean_applies
-
-    def spy(*args):
-        seen.append(args)
-        return program(*args)
-
     # The general separable program: ``ds.fit`` takes its lean solve (``_lean``) first.
-    _engine._solve_separable, _engine.lean_applies = spy, lambda *a: False
-    try:
-        ds.fit((start, target), free)
-    finally:
-        _engine._solve_separable, _engine.lean_applies = program, lean
-    return seen[0]
+    return _common.first_call_arguments(
+        _engine,
+        "_solve_separable",
+        lambda: ds.fit((start, target), free),
+        lean_applies=lambda *a: False,
+    )
 
 
 def _stacks(t, problem):
