@@ -176,6 +176,9 @@ class Constants(eqx.Module):
     sums: jax.Array  # (pairs of them, C)
     kept: jax.Array  # true (the weights are >= 0): ``_xla.materialized``'s flag
     shared: bool = eqx.field(static=True)
+    # Where ``shared``: the weights and the target less the fixed rest as ``(C, N)``, the
+    # layout in which a product over the pixels reads them without a transpose per step.
+    transposed: tuple[jax.Array, jax.Array] | None = None
 
 
 def _pixel_sum(x: jax.Array) -> jax.Array:
@@ -213,7 +216,8 @@ def constants(problem: _Problem, u0: jax.Array, shared: bool) -> Constants:
     full = [_per_channel(x) for x in fixed]
     sums = [_pixel_sum(w * full[i] * full[j]) for i, j in _pairs(len(fixed))]
     sums = jnp.stack(sums) if sums else jnp.zeros((0, C), u0.dtype)
-    return Constants(w, fixed, sums, jnp.all(w >= 0), shared)
+    transposed = (w.T, cols[K].T) if shared else None
+    return Constants(w, fixed, sums, jnp.all(w >= 0), shared, transposed)
 
 
 def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, tuple]:
@@ -249,12 +253,19 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     col_list = [*cols, *(dV[i][a] for a in range(m) for i in range(v))]
     col_at = [*x_at, *(d_at[a, j] for a in range(m) for j in vary)]
     w = const.w
-    if const.shared:  # rows and columns (N,) but the target's, weights (N, C)
-        R = jnp.stack(rows)[:, :, None] * w  # (r, N, C)
-        shared_cols = [q for q, at in zip(col_list, col_at, strict=True) if at != K]
+    if const.shared:
+        # Rows and columns (N,) but the target's, weights (N, C): the rows weighted per
+        # channel against the columns and the target's channels, as one product
+        # (one kernel, where a product per block and its transposes took several).
+        # XLA's CPU products take their operands as (M, N) @ (N, P) without copies.
+        w_t, z_t = const.transposed
+        r = len(rows)
         shared_at = [at for at in col_at if at != K]
-        prod = jnp.einsum("rnc,qn->rqc", R, jnp.stack(shared_cols))
-        prod_z = jnp.einsum("rnc,nc->rc", R, cols[K])
+        Q = jnp.stack([q for q, at in zip(col_list, col_at, strict=True) if at != K], axis=1)
+        Rw = (jnp.stack(rows)[:, None, :] * w_t[None]).reshape(r * C, -1)
+        M = (Rw @ jnp.concatenate([Q, cols[K]], axis=1)).reshape(r, C, -1)
+        prod = jnp.swapaxes(M[:, :, : Q.shape[1]], 1, 2)  # (r, q, C)
+        prod_z = jnp.diagonal(M[:, :, Q.shape[1] :], axis1=1, axis2=2)  # (r, C)
         blocks = [(prod, np.array(shared_at)), (prod_z[:, None, :], np.array([K]))]
     else:
         R = jnp.stack(rows) * w  # (r, N, C)
@@ -298,9 +309,24 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     drho = jnp.stack(
         [sum(_per_channel(dV[i][a]) * c[j] for i, j in enumerate(vary)) for a in range(m)]
     )
-    wr = (w * rho).reshape(-1)
-    f = wr @ rho.reshape(-1)
-    grad = 2 * (drho.reshape(m, -1) @ wr)
+    w_rho = w * rho
+    if const.shared:
+        # The shared columns and the residuals' channels against the weighted residuals,
+        # as one product: the bases' rows give B^T W rho, the tangents' the gradient
+        # (drho_a = sum_i dV_ia c_i), the residuals' diagonal the sum of squares.
+        at_q = {at: i for i, at in enumerate(shared_at)}
+        rho_t = sum(cols[j][None, :] * c[j][:, None] for j in range(K)) - z_t
+        # (C, q + C), read by columns: a transpose of the product would become a
+        # product of transposed operands, which XLA's CPU backend runs unvectorized.
+        M2 = (w_t * rho_t) @ jnp.concatenate([Q, rho], axis=1)
+        f = jnp.trace(M2[:, Q.shape[1] :])
+        grad = 2 * jnp.stack([sum(M2[:, at_q[d_at[a, j]]] @ c[j] for j in vary) for a in range(m)])
+        b_rho = jnp.stack([M2[:, at_q[k]] for k in range(K)])  # (K, C)
+    else:
+        wr = w_rho.reshape(-1)
+        f = wr @ rho.reshape(-1)
+        grad = 2 * (drho.reshape(m, -1) @ wr)
+        b_rho = _pixel_sum(jnp.stack(cols[:K]) * w_rho)
     # q[k] (m, C): the change of the colors' normal equations with u, the colors held;
     # the colors' own change is -G_SS^-1 q on their support (0 off it).
     q = []
@@ -316,11 +342,6 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     # The gradient is J^T W rho: B^T W rho is 0 where the colors solve their normal
     # equations exactly, but those come from the sums and are off by their rounding,
     # which would stall the solve short of the precision the residuals allow.
-    w_rho = wr.reshape(rho.shape)
-    if const.shared:
-        b_rho = jnp.stack(cols[:K]) @ w_rho  # (K, C)
-    else:
-        b_rho = _pixel_sum(jnp.stack(cols[:K]) * w_rho)
     grad = grad - 2 * jnp.einsum("kac,kc->a", sol, jnp.where(jnp.stack(on), b_rho, 0.0))
     # Gauss-Newton: J_a = drho_a - B sol_a (the reduced residuals' Jacobian), and
     # J^T W J from the same sums (B^T W drho_b is g1's color rows).
@@ -330,7 +351,9 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     H = 2 * (H + jnp.einsum("kac,klc,lbc->ab", sol, Gk, sol))
     # The unclamped image less the target, for the closed form's check; the varying
     # bases and the tangents of the residuals, for the Jacobian at the result
-    # (:func:`tangents_at`).
+    # (:func:`tangents_at`). (Carried from step to step as they are: a state carrying the
+    # varying columns and their tangents instead, these made from them at the result,
+    # ran the bench_fit solve in 1.17x the time.)
     varying = tuple(cols[j] for j in vary if j < K)
     return f, (grad, 0.5 * (H + H.T), jnp.concatenate(theta), rho, varying, drho)
 
