@@ -213,11 +213,27 @@ def constants(problem: _Problem, u0: jax.Array, shared: bool) -> Constants:
     cols = _columns(u0, problem, shared)
     w = _roots(problem) ** 2
     fixed = [cols[j] for j in range(K + 1) if j not in vary]
-    full = [_per_channel(x) for x in fixed]
-    sums = [_pixel_sum(w * full[i] * full[j]) for i, j in _pairs(len(fixed))]
-    sums = jnp.stack(sums) if sums else jnp.zeros((0, C), u0.dtype)
-    transposed = (w.T, cols[K].T) if shared else None
-    return Constants(w, fixed, sums, jnp.all(w >= 0), shared, transposed)
+    pairs = _pairs(len(fixed))
+    transposed = None
+    if shared:  # the fixed bases (N,) then the target less the rest (N, C)
+        w_t, z_t = transposed = (w.T, cols[K].T)
+        n = len(fixed) - 1
+        # Every pair's sums from one product (each sum of its own took a kernel or more):
+        # row i * C + c the column i weighted in channel c, against the bases and the
+        # target's channels.
+        rows = jnp.concatenate([*(x[None, :] * w_t for x in fixed[:n]), z_t * w_t])
+        M = rows @ jnp.concatenate([*(x[:, None] for x in fixed[:n]), fixed[n]], axis=1)
+        ch = np.arange(C)
+        at = lambda j: np.full(C, j) if j < n else n + ch  # noqa: E731
+        sums = M[np.array([i * C + ch for i, _ in pairs]), np.array([at(j) for _, j in pairs])]
+    else:
+        full = [_per_channel(x) for x in fixed]
+        sums = [_pixel_sum(w * full[i] * full[j]) for i, j in pairs]
+        sums = jnp.stack(sums) if sums else jnp.zeros((0, C), u0.dtype)
+    # ``materialized``'s flag: true (weights are squares), read from one weight, which
+    # costs no pass over them.
+    kept = w[0, 0] >= 0
+    return Constants(w, fixed, sums, kept, shared, transposed)
 
 
 def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, tuple]:

@@ -79,6 +79,12 @@ def cases():
             SPEC + ",lights[0].spot_exponent,lights[0].quadratic_attenuation",
         ),
         ("two views", two, SPEC),
+        (
+            # No fixed basis: the target less the rest is the one fixed column.
+            "specular alone",
+            [(sphere(shininess=40.0, specular=(0.4, 0.4, 0.4)), np.asarray(ds.render(white)))],
+            "material.specular,material.shininess",
+        ),
     ]
 
 
@@ -89,6 +95,7 @@ TRUTHS = {
     "colored light": DEFAULT,
     "spotlight, attenuation": [0.6, 0.4, 0.3, 0.7, 0.6, 0.5, 20.0, 6.0, 0.05],
     "two views": DEFAULT,
+    "specular alone": [0.7, 0.6, 0.5, 25.0],
 }
 IDS = [c[0] for c in CASES]
 
