@@ -186,7 +186,7 @@ def summarize(
     # 2.4-3.0 with the Jacobian formed and fused into each of its consumers.
     t = tangents(theta, problem) if given is None else given
     r, T = t.r, t.T
-    flag = jnp.all(problem.views[0].sqrt_w >= 0) if materialize else None
+    flag = problem.views[0].sqrt_w.reshape(-1)[0] >= 0 if materialize else None
     if flag is not None:
         r, T = materialized((r, T), flag)
     used = jnp.concatenate([(v.sqrt_w > 0).reshape(-1) for v in problem.views])

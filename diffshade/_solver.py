@@ -197,6 +197,10 @@ class BoundedLevenbergMarquardt(Damped, optx.AbstractLeastSquaresSolver):
         return unravel(y_n), new, aux
 
 
+# Damped systems of at most this many unknowns are solved written out (see damped_step).
+SMALL_SYSTEM = 3
+
+
 def damped_step(y, H, g, lam, lower):
     """Marquardt's damped step from ``y`` for the quadratic model ``g``, ``H``, projected
     onto the lower bounds: the unknowns without effect (a zero diagonal of ``H``) or on
@@ -212,8 +216,16 @@ def damped_step(y, H, g, lam, lower):
     rhs = jnp.where(free, -g, 0.0)
     # A is symmetric positive definite on the free block (H is positive semidefinite,
     # lam diag(H) > 0 there), the identity elsewhere.
-    L = jnp.linalg.cholesky(A)
-    s = jax.scipy.linalg.cho_solve((L, True), rhs)
+    n = A.shape[0]
+    if n <= SMALL_SYSTEM:
+        # Written out (``_separable._spd_solve``): a few fused kernels, where LAPACK's
+        # Cholesky and two triangular solves took three calls and their layout copies.
+        from ._separable import _spd_solve  # noqa: PLC0415
+
+        s = jnp.stack(_spd_solve([[A[i, j] for j in range(n)] for i in range(n)], list(rhs)))
+    else:
+        L = jnp.linalg.cholesky(A)
+        s = jax.scipy.linalg.cho_solve((L, True), rhs)
     s = jnp.where(free & jnp.all(jnp.isfinite(s)), s, 0.0)
     return jnp.maximum(y + s, lower) - y
 
