@@ -427,7 +427,7 @@ class ReducedGaussNewton(Damped, optx.AbstractMinimiser):
             keep(H_t, state.H),
         )
         aux = jax.tree.map(keep, aux_t, state.aux)
-        nxt = damped_step(y_n, H_n, g_n, lam, lower)
+        nxt = damped_step(y_n, H_n, g_n, lam, lower, written_out=True)
         terminate = stops(accept, first, finite, self._small(y_t, s), self._small(y_n, nxt), lam)
         new = _State(
             y=y_n,

@@ -197,15 +197,15 @@ class BoundedLevenbergMarquardt(Damped, optx.AbstractLeastSquaresSolver):
         return unravel(y_n), new, aux
 
 
-# Damped systems of at most this many unknowns are solved written out (see damped_step).
-SMALL_SYSTEM = 3
-
-
-def damped_step(y, H, g, lam, lower):
+def damped_step(y, H, g, lam, lower, written_out: bool = False):
     """Marquardt's damped step from ``y`` for the quadratic model ``g``, ``H``, projected
     onto the lower bounds: the unknowns without effect (a zero diagonal of ``H``) or on
     their bound with the gradient pointing outwards stay; the others solve
-    ``(H + lam diag(H)) s = -g``."""
+    ``(H + lam diag(H)) s = -g``; with ``written_out`` (a few unknowns, never under
+    ``vmap``) by ``_separable._spd_solve`` instead of LAPACK's Cholesky and two triangular
+    solves: a few fused kernels for the lean solve's step (its program in 0.96x the time),
+    where vmapped over ``fit_batch``'s items the batched LAPACK calls are faster (the
+    batch solved in 1.2x the time written out)."""
     d = jnp.diag(H)
     scale = jnp.max(d)
     inert = d <= 1e-12 * scale + jnp.finfo(d.dtype).tiny
@@ -217,9 +217,7 @@ def damped_step(y, H, g, lam, lower):
     # A is symmetric positive definite on the free block (H is positive semidefinite,
     # lam diag(H) > 0 there), the identity elsewhere.
     n = A.shape[0]
-    if n <= SMALL_SYSTEM:
-        # Written out (``_separable._spd_solve``): a few fused kernels, where LAPACK's
-        # Cholesky and two triangular solves took three calls and their layout copies.
+    if written_out:
         from ._separable import _spd_solve  # noqa: PLC0415
 
         s = jnp.stack(_spd_solve([[A[i, j] for j in range(n)] for i in range(n)], list(rhs)))
