@@ -58,6 +58,7 @@ from ._report import _rtol, _target_eps, report, rounding_floor, summarize
 from ._scene import Scene
 from ._solver import BoundedLevenbergMarquardt
 from ._status import codes as status_code
+from ._xla import import_lapack_early
 
 
 @dataclasses.dataclass
@@ -358,6 +359,7 @@ def fit_batch(
     - ``exclude_edges``, ``luminance``: as for :func:`diffshade.fit`, for every item.
     """
     views = _as_views(views)
+    import_lapack_early()  # for the report's QR, while the fit gets ready
     check_options(noise, max_steps, tolerance)
     check_count("starts", starts)
     check_count("round_steps", round_steps)

@@ -70,6 +70,7 @@ from ._scene import Scene, _is_concrete, cast
 from ._solver import BoundedLevenbergMarquardt
 from ._status import names as _status_names
 from ._verdict import neighbours
+from ._xla import import_lapack_early
 
 STATUS_NAMES = tuple(_status_names())
 
@@ -481,6 +482,7 @@ def fit(
       error.
     """
     views = _as_views(views)
+    import_lapack_early()  # for the report's QR, while the fit gets ready
     check_options(noise, max_steps, tolerance)
     if separable not in ("auto", True, False):
         raise ValueError(f"separable: expected 'auto', True or False, got {separable!r}")

@@ -20,6 +20,8 @@ process-wide), and so do ``fit_batch``'s vmapped solves (0.9x the throughput wit
 from __future__ import annotations
 
 import os
+import sys
+import threading
 import warnings
 from typing import Any
 
@@ -110,3 +112,30 @@ def materialized(tree: Any, flag: Any) -> Any:
     return jax.lax.cond(
         flag, lambda t: t, lambda t: jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), t), tree
     )
+
+
+# SciPy's LAPACK wrappers: JAX imports them when it first lowers a LAPACK call in a
+# process (the summary's QR in a fit), which took 0.11-0.18 s of a first ``ds.fit`` here.
+LAPACK_MODULE = "scipy.linalg.cython_lapack"
+_lapack_import: list[threading.Thread] = []
+
+
+def import_lapack_early() -> None:
+    """Start importing :data:`LAPACK_MODULE` on a thread of its own, once per process,
+    where it is not imported yet: a first fit calls this as it starts, and the import
+    runs while the fit computes its fragments and traces its solve (a first fit at
+    128x128 in a median of 2.21 s against 2.36 s, 8 fresh processes each, alternating).
+    Python's import lock makes JAX wait for it where it needs the module first; a
+    failure is JAX's to report then."""
+    if _lapack_import or LAPACK_MODULE in sys.modules:
+        return
+
+    def load() -> None:
+        try:
+            __import__(LAPACK_MODULE)
+        except Exception:  # noqa: BLE001, S110 (JAX's own import raises it where it matters)
+            pass
+
+    thread = threading.Thread(target=load, name="diffshade-lapack-import", daemon=True)
+    _lapack_import.append(thread)
+    thread.start()

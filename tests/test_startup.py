@@ -261,3 +261,26 @@ def test_the_cpu_flags_are_those_the_installed_xla_knows():
     )
     flags = _loaded_after(code)["result"]
     assert flags == _xla.known_flags(jax_lib.version)
+
+
+def test_a_first_fit_starts_importing_lapack_on_a_thread_once():
+    """``ds.fit`` starts importing SciPy's LAPACK wrappers on a thread of its own (JAX
+    imports them when it first lowers a LAPACK call, the report's QR), once per process;
+    a render does not."""
+    code = """
+import sys, threading
+import diffshade as ds
+from diffshade import _xla
+names = []
+start = threading.Thread.start
+threading.Thread.start = lambda self: names.append(self.name) or start(self)
+scene = ds.Scene(viewport=ds.Viewport(24, 24))
+image = ds.render(scene)
+before = [_xla.LAPACK_MODULE in sys.modules, names.count("diffshade-lapack-import")]
+for _ in range(2):
+    ds.fit((scene, image), "material.diffuse")
+_xla._lapack_import[0].join()
+result = [before, names.count("diffshade-lapack-import"), _xla.LAPACK_MODULE in sys.modules]
+"""
+    out = _loaded_after(code)
+    assert out["result"] == [[False, 0], 1, True]
