@@ -241,7 +241,8 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     gradient, Gauss-Newton's matrix and the closed-form colors there (color k's
     channels, in order): the sums from one product per step (the varying columns and
     their tangents, weighted, against every column and the tangents), the sum of
-    squares and the gradient from the residuals."""
+    squares and the gradient from the residuals (where the channels share their bases,
+    a second product: the columns and the residuals against the weighted residuals)."""
     problem, const = args
     K = len(problem.linear)
     C = problem.views[0].target.shape[-1]

@@ -9,9 +9,9 @@ first JAX computation of the process.
 
 The fit's programs (:func:`jit`, for ``_export.exportable`` and ``_export.compiled``)
 are compiled with :data:`FIT_OPTIONS`, per program: XLA's CPU fusion emitters turned
-off, its older elemental emitters taking their place. The lean solve at 128x128 (100
-fusions, most of them small) then compiles in about 0.6x the time and runs in about
-0.8x (``experiments/bench_fit.py`` compares the two in one process), and the sphere's
+off, its older elemental emitters taking their place. The lean solve at 128x128 (about
+100 fusions, most of them small) then compiles in about 0.6x the time and runs in
+0.8-0.95x (``experiments/bench_fit.py`` compares the two in one process), and the sphere's
 ray cast compiles in about half the time. The forward model's other programs keep
 XLA's defaults (the smooth-shaded mesh's shading ran 1.4x slower with the option set
 process-wide), and so do ``fit_batch``'s vmapped solves (0.9x the throughput with it).
