@@ -407,6 +407,18 @@ def exportable(fn: Callable) -> Callable:
     once per structure (:meth:`_Split.described`), not once per call. Under an outer
     transformation (``vmap``, ``grad``), and where a leaf cannot be hashed, the call
     goes through ``eqx.filter_jit``."""
+    return _program(fn, export=True)
+
+
+def compiled(fn: Callable) -> Callable:
+    """``fn`` jitted as :func:`exportable` jits it (arrays traced, all else static,
+    compiled with ``_xla.FIT_OPTIONS``), but never exported: for a program whose
+    results ``jax.export`` cannot serialize (the ray cast's fragments)."""
+    return _program(fn, export=False)
+
+
+def _program(fn: Callable, export: bool) -> Callable:
+    """:func:`exportable` (``export``) or :func:`compiled`."""
     jitted = eqx.filter_jit(fn)
     program = f"{fn.__module__}.{fn.__qualname__}"
     # The rest of the arguments -> the program (``_lru.lookup``'s entries), for the
@@ -419,7 +431,7 @@ def exportable(fn: Callable) -> Callable:
         if parts is None:  # eqx.filter_jit says what cannot be hashed; exported calls
             return jitted(*args)  # do not batch under an outer transform
         splits, arrays, statics = parts
-        if _FOLDER is not None:
+        if export and _FOLDER is not None:
             try:
                 key = _key_of(program, [s.described(a) for s, a in zip(splits, args, strict=True)])
             except _Unkeyable:
@@ -433,32 +445,9 @@ def exportable(fn: Callable) -> Callable:
                     run = _export(key, program, _flat(fn, statics), arrays)
                 if run is not None:
                     return run(*arrays)
-        return _jitted(fn, runs, statics)(*arrays)
-
-    call.runs = runs  # type: ignore[attr-defined]
-    return call
-
-
-def _jitted(fn: Callable, runs: dict, statics: tuple[_Static, ...]) -> Callable:
-    """``fn``'s program for the arguments' rest ``statics``, compiled with
-    ``_xla.FIT_OPTIONS`` (made once per rest: ``runs``, the latest MAX_STRUCTURES)."""
-    return lookup(runs, statics, lambda: _xla.jit(_flat(fn, statics)), entries=MAX_STRUCTURES)
-
-
-def compiled(fn: Callable) -> Callable:
-    """``fn`` jitted as :func:`exportable` jits it (arrays traced, all else static,
-    compiled with ``_xla.FIT_OPTIONS``), but never exported: for a program whose
-    results ``jax.export`` cannot serialize (the ray cast's fragments)."""
-    jitted = eqx.filter_jit(fn)
-    runs: dict[tuple[_Static, ...], tuple[Callable, int]] = {}
-
-    @functools.wraps(fn)
-    def call(*args: Any) -> Any:
-        parts = _split_all(args)
-        if parts is None:
-            return jitted(*args)
-        _, arrays, statics = parts
-        return _jitted(fn, runs, statics)(*arrays)
+        # Compiled with ``_xla.FIT_OPTIONS``, once per rest of the arguments.
+        make = lambda: _xla.jit(_flat(fn, statics))  # noqa: E731
+        return lookup(runs, statics, make, entries=MAX_STRUCTURES)(*arrays)
 
     call.runs = runs  # type: ignore[attr-defined]
     return call
