@@ -330,12 +330,13 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
     drho = jnp.stack(
         [sum(_per_channel(dV[i][a]) * c[j] for i, j in enumerate(vary)) for a in range(m)]
     )
-    w_rho = w * rho
     if const.shared:
         # The shared columns and the residuals' channels against the weighted residuals,
         # as one product: the bases' rows give B^T W rho, the tangents' the gradient
         # (drho_a = sum_i dV_ia c_i), the residuals' diagonal the sum of squares.
         at_q = {at: i for i, at in enumerate(shared_at)}
+        # The residuals again, (C, N), as the product reads them: a few multiply-adds
+        # per pixel, where a transpose of rho is a copy of its own.
         rho_t = sum(cols[j][None, :] * c[j][:, None] for j in range(K)) - z_t
         # (C, q + C), read by columns: a transpose of the product would become a
         # product of transposed operands, which XLA's CPU backend runs unvectorized.
@@ -344,6 +345,7 @@ def reduced(u: jax.Array, args: tuple[_Problem, Constants]) -> tuple[jax.Array, 
         grad = 2 * jnp.stack([sum(M2[:, at_q[d_at[a, j]]] @ c[j] for j in vary) for a in range(m)])
         b_rho = jnp.stack([M2[:, at_q[k]] for k in range(K)])  # (K, C)
     else:
+        w_rho = w * rho
         wr = w_rho.reshape(-1)
         f = wr @ rho.reshape(-1)
         grad = 2 * (drho.reshape(m, -1) @ wr)
